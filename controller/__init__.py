@@ -1,0 +1,1 @@
+"""The controller side: the MIMO first-order SMC design (pure) and its daemon."""

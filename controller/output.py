@@ -1,0 +1,27 @@
+"""The controller's output stage: what may leave the controller as a heat command."""
+
+from __future__ import annotations
+
+import math
+
+SAT_NONE = 0
+SAT_CLAMPED = 1
+SAT_NONFINITE = 2
+
+
+def safe_command(u1: float, u2: float, limit: float) -> tuple[float, float, int]:
+    """Clamp to ±limit (the DBC's range); a NaN/inf command becomes zero heat.
+
+    Returns (u1, u2, flag) with flag SAT_NONE, SAT_CLAMPED or SAT_NONFINITE, so
+    a non-finite value can never reach the bus.
+    """
+    if not (math.isfinite(u1) and math.isfinite(u2)):
+        return 0.0, 0.0, SAT_NONFINITE
+    flag = SAT_NONE
+    if abs(u1) > limit:
+        u1 = math.copysign(limit, u1)
+        flag = SAT_CLAMPED
+    if abs(u2) > limit:
+        u2 = math.copysign(limit, u2)
+        flag = SAT_CLAMPED
+    return u1, u2, flag

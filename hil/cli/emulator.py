@@ -1,0 +1,29 @@
+"""``hil emulator``: the plant emulator daemon (the kilns' sensors and heat sources on CAN)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hil.cli import _daemon
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("emulator", help="run the plant emulator daemon", description=__doc__)
+    _daemon.add_common(p)
+    p.add_argument("--trace", type=Path, metavar="FILE.npz",
+                   help="write the true trajectory (every tick) here at exit")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.daemon import StopFlag
+    from plant_emulator.daemon import main_emulator
+
+    stop = StopFlag().install()
+    setup = _daemon.load(args)
+    with _daemon.opened(args, setup, role="plant") as (bus, codec, tel):
+        return main_emulator(scenario=setup.scenario, rig=setup.rig, bus=bus, codec=codec,
+                             telemetry=tel, speed=args.speed, duration=args.duration,
+                             ready_file=args.ready_file, summary_file=args.summary,
+                             trace_file=args.trace, stop=stop)

@@ -1,0 +1,62 @@
+"""``hil simulate``: the offline closed loop (no bus, no processes) and its metrics."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="offline closed-loop simulation of a scenario",
+                       description=__doc__)
+    p.add_argument("--scenario", required=True, metavar="NAME_OR_PATH")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("--plot", type=Path, metavar="FILE.png", help="write the figures")
+    p.add_argument("--force", action="store_true", help="run an infeasible design anyway")
+    p.add_argument("--tuning", choices=["conventional", "cone"],
+                   help="override the scenario's tuning (to compare the two)")
+    p.add_argument("--delay-samples", type=int, metavar="N",
+                   help="delay commands by N samples (1 models the bus of the HIL rig)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.config import load_scenario
+    from hil.errors import ConfigError
+    from hil.simulation import simulate
+
+    sc = load_scenario(args.scenario)
+    upd = {}
+    if args.tuning:
+        upd["design"] = sc.design.model_copy(update={"tuning": args.tuning})
+    if args.delay_samples is not None:
+        if not 0 <= args.delay_samples <= 100:
+            raise ConfigError(f"--delay-samples: {args.delay_samples} outside 0..100")
+        upd["delay_samples"] = args.delay_samples
+    if upd:
+        sc = sc.model_copy(update=upd)
+    res = simulate(sc, force=args.force)
+    out = dict(res.metrics)
+    out["feasible"] = res.feasible
+    if res.failing:
+        out["failing"] = res.failing[0]
+    if res.why:
+        out["why"] = res.why
+    tr = res.traces
+    out["k10_min"] = float(tr["k10"].min())
+    out["sigma_max"] = float(tr["sigma"].max())
+    if args.plot:
+        from hil.plots import plot_run
+
+        plot_run(tr, args.plot, title=f"{sc.name} (offline)")
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        from hil.report import metrics_table
+
+        print(metrics_table(out, title=f"{sc.name}: offline closed loop"))
+    if res.why:
+        print(f"warning: loop unstable: {res.why}", file=sys.stderr)
+    return 0

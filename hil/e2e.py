@@ -1,0 +1,176 @@
+"""End-to-end protection of our CAN frames, in the style of AUTOSAR E2E profile 1.
+
+Pure functions and a small state machine; no I/O.
+
+Layout (every frame of ``dbc/kiln_hil.dbc``): byte 0 is the CRC, bits 8..11 (the
+low nibble of byte 1) the rolling counter.
+
+- CRC: CRC-8 SAE J1850 (polynomial 0x1D, init 0xFF, final XOR 0xFF) over the data
+  ID's low byte, the data ID's high byte, then payload bytes 1..7 (byte 0, the CRC
+  itself, is left out).  The data ID is the frame's 11-bit CAN ID, so a frame
+  copied onto another ID fails its CRC.
+- Counter: 0, 1, ..., 14, 0, ... (modulo 15, as in profile 1); 15 is never sent and
+  a received 15 is invalid.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import NamedTuple
+
+#: Counter values run 0..COUNTER_MAX and then wrap to 0.
+COUNTER_MAX = 14
+#: Number of distinct valid counter values (the modulus of counter arithmetic).
+COUNTER_MODULUS = COUNTER_MAX + 1
+#: The 4-bit value that is never sent.
+COUNTER_INVALID = 15
+
+_POLY = 0x1D
+_INIT = 0xFF
+_XOR_OUT = 0xFF
+
+
+def _make_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ _POLY) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+#: The CRC-8 SAE J1850 lookup table (byte -> CRC step).
+CRC_TABLE = _make_table()
+_TABLE = CRC_TABLE
+
+
+def crc8_j1850(data: bytes, *, init: int = _INIT, xor_out: int = _XOR_OUT) -> int:
+    """CRC-8 SAE J1850 of ``data`` (check value for ``b"123456789"``: 0x4B)."""
+    crc = init
+    table = _TABLE
+    for b in data:
+        crc = table[crc ^ b]
+    return crc ^ xor_out
+
+
+def crc8_update(crc: int, data: bytes) -> int:
+    """Feed ``data`` into a running (not yet final-XORed) J1850 CRC state."""
+    table = _TABLE
+    for b in data:
+        crc = table[crc ^ b]
+    return crc
+
+
+def e2e_seed(data_id: int) -> int:
+    """The running CRC state after the data ID's low and high byte (precomputable)."""
+    return _TABLE[_TABLE[_INIT ^ (data_id & 0xFF)] ^ ((data_id >> 8) & 0xFF)]
+
+
+def e2e_crc(data_id: int, payload: bytes) -> int:
+    """The E2E CRC of a frame: over data-ID low byte, high byte, then ``payload[1:]``.
+
+    ``payload`` is the whole frame data (its byte 0, where the CRC goes, is skipped).
+    """
+    return crc8_update(e2e_seed(data_id), payload[1:]) ^ _XOR_OUT
+
+
+def next_counter(counter: int) -> int:
+    """The counter value that follows ``counter`` (14 wraps to 0)."""
+    return (counter + 1) % COUNTER_MODULUS
+
+
+def counter_delta(received: int, last: int) -> int:
+    """How far ``received`` is ahead of ``last``, modulo 15 (0 = repeated, 1 = next)."""
+    return (received - last) % COUNTER_MODULUS
+
+
+class Verdict(Enum):
+    """The result of checking one received counter (AUTOSAR profile-1 statuses)."""
+
+    #: First frame seen (or first after :meth:`CounterMonitor.reset`): accepted.
+    INITIAL = "initial"
+    #: The expected next counter: accepted.
+    OK = "ok"
+    #: Some frames were lost, but no more than the allowed delta: accepted.
+    OK_SOME_LOST = "ok_some_lost"
+    #: Same counter as the last accepted frame (stale or replayed): rejected.
+    REPEATED = "repeated"
+    #: Jumped further than the allowed delta: rejected (the monitor resynchronises).
+    WRONG_SEQUENCE = "wrong_sequence"
+    #: Not a valid counter value (15, or outside 0..15): rejected.
+    INVALID = "invalid"
+
+    @property
+    def accepted(self) -> bool:
+        """Whether a frame with this verdict may be used."""
+        return self in _ACCEPTED
+
+
+_ACCEPTED = frozenset({Verdict.INITIAL, Verdict.OK, Verdict.OK_SOME_LOST})
+
+
+class CounterCheck(NamedTuple):
+    """A verdict, how many frames were lost before this one, and whether to use it."""
+
+    verdict: Verdict
+    lost: int
+    accepted: bool
+
+
+class CounterMonitor:
+    """Checks the rolling counter of one frame ID, as AUTOSAR E2E profile 1 does.
+
+    ``max_delta`` is profile 1's MaxDeltaCounterInit: the largest accepted jump
+    (1 accepts only the next counter, 2 tolerates one lost frame).  As in profile 1,
+    each repeated counter widens the allowed jump by one (up to 14), so a stream
+    that stalls and resumes is not rejected twice; any accepted frame or a wrong
+    sequence resets it.  After WRONG_SEQUENCE the monitor takes the received
+    counter as the new reference, so the following frame is OK again.
+    """
+
+    __slots__ = ("_allowed", "_last", "max_delta")
+
+    def __init__(self, max_delta: int = 2) -> None:
+        if not 1 <= max_delta <= COUNTER_MAX:
+            raise ValueError(f"max_delta must be in 1..{COUNTER_MAX}, got {max_delta}")
+        self.max_delta = max_delta
+        self._allowed = max_delta
+        self._last: int | None = None
+
+    @property
+    def last(self) -> int | None:
+        """The last accepted counter (None before the first frame)."""
+        return self._last
+
+    def reset(self) -> None:
+        """Forget the history: the next frame is INITIAL."""
+        self._last = None
+        self._allowed = self.max_delta
+
+    def check(self, counter: int) -> CounterCheck:
+        """Check a received counter and update the state."""
+        if not 0 <= counter <= COUNTER_MAX:
+            return _INVALID
+        last = self._last
+        if last is None:
+            self._last = counter
+            return _INITIAL
+        delta = (counter - last) % COUNTER_MODULUS
+        if delta == 0:
+            self._allowed = min(self._allowed + 1, COUNTER_MAX)
+            return _REPEATED
+        allowed = self._allowed
+        self._allowed = self.max_delta
+        self._last = counter
+        if delta == 1:
+            return _OK
+        if delta <= allowed:
+            return CounterCheck(Verdict.OK_SOME_LOST, delta - 1, True)
+        return CounterCheck(Verdict.WRONG_SEQUENCE, delta - 1, False)
+
+
+_OK = CounterCheck(Verdict.OK, 0, True)
+_INITIAL = CounterCheck(Verdict.INITIAL, 0, True)
+_REPEATED = CounterCheck(Verdict.REPEATED, 0, False)
+_INVALID = CounterCheck(Verdict.INVALID, 0, False)

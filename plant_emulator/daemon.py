@@ -1,0 +1,266 @@
+"""The plant emulator daemon: the "hardware" of the rig, a thin shell around the model.
+
+Each tick (``emulator.step_s`` of simulated time): read the newest valid heat
+command, let the supervisor decide what is applied (hold, command, watchdog,
+interlock), broadcast the sampled temperatures, integrate the plant over the
+tick, and broadcast status and clock at their DBC cycle times.  Frames are
+received on python-can's Notifier thread into a listener that E2E-checks them;
+invalid frames are counted by kind and never applied.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from hil.bus import LatestFrames
+from hil.codec import Codec
+from hil.config import Rig, Scenario
+from hil.daemon import SimClock, StopFlag, write_atomic, write_json
+from hil.errors import FrameError
+from hil.loop import FixedRateLoop, Tick, apply_realtime
+from plant_emulator.model import Plant, steady_state_input
+from plant_emulator.supervisor import Command, PlantMode, PlantSupervisor
+
+log = logging.getLogger("plant_emulator")
+
+RECEIVES = ("HeatCmd", "PlantCommand")
+TRACE_KEYS = ("t", "x1", "x2", "w1", "w2", "u1", "u2", "m1", "m2", "mode")
+T_MIN, T_MAX = -100.0, 2000.0  # the DBC's range of dT1/dT2
+SENSOR_OK, SENSOR_OUT_OF_RANGE = 0, 1
+RESET_INTERLOCK, RESET_WATCHDOG = 1, 2
+
+
+@dataclass
+class Sensor:
+    """Measurement model: offset, Gaussian noise, quantisation (all optional)."""
+
+    offset: tuple[float, float] = (0.0, 0.0)
+    noise: float = 0.0
+    quant: float = 0.0
+    rng: random.Random = field(default_factory=lambda: random.Random(0))
+
+    def read(self, x: float, ch: int) -> float:
+        y = x + self.offset[ch]
+        if self.noise:
+            y += self.rng.gauss(0.0, self.noise)
+        if self.quant:
+            y = round(y / self.quant) * self.quant
+        return y
+
+
+class Emulator:
+    """One emulator run; ``run()`` returns the summary dict (counters, mode, timing)."""
+
+    def __init__(self, *, scenario: Scenario, rig: Rig, plant: Plant, bus: can.BusABC,
+                 codec: Codec, telemetry: object | None, speed: float,
+                 duration: float | None = None, stop: StopFlag | None = None,
+                 ready_file: Path | None = None, trace: bool = False) -> None:
+        em = rig.emulator
+        self.sc, self.rig, self.plant, self.bus, self.codec = scenario, rig, plant, bus, codec
+        self.tel = telemetry
+        self.speed = speed
+        self.duration = duration
+        self.stop = stop or StopFlag()
+        self.ready_file = ready_file
+        self.step_s = em.step_s
+        x0 = (plant.state.x1, plant.state.x2)
+        self.supervisor = PlantSupervisor(hold=steady_state_input(plant.coeffs, *x0),
+                                          watchdog_timeout=em.watchdog_timeout_s,
+                                          interlock_dT=em.interlock_dT_K)
+        self.sensor = Sensor(offset=em.sensor_offset_K, noise=em.sensor_noise_K,
+                             quant=em.sensor_quant_K, rng=random.Random(em.seed))
+        self.enc = {n: codec.encoder(n) for n in ("PlantTemps", "PlantStatus", "PlantClock",
+                                             "PlantSession")}
+        self.listener = LatestFrames(codec.decoder(RECEIVES))
+        self.every = {n: max(1, round((codec.frame(n).cycle_time_s or self.step_s) / self.step_s))
+                      for n in ("PlantStatus", "PlantClock", "PlantSession")}
+        self.tx_frames = 0
+        self.tx_errors = 0
+        self.rx_seen = 0
+        self._cmd_seq = 0
+        self._last_cmd_rx: float | None = None
+        self._last_plantcmd_rx: float | None = None
+        self._applied = (0.0, 0.0)
+        self._last_index = 0
+        self._clock: SimClock | None = None
+        self._last_bus_pub = -math.inf
+        self._last_mode = self.supervisor.mode
+        self.control_start: float | None = None  # sim time of the first running command
+        self.trace: dict[str, list[float]] | None = (
+            {k: [] for k in TRACE_KEYS} if trace else None)
+
+    # ------------------------------------------------------------------ I/O helpers
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg, timeout=0.0)
+            self.tx_frames += 1
+        except can.CanError as exc:
+            self.tx_errors += 1
+            if self.tx_errors in (1, 10, 100, 1000) or self.tx_errors % 10000 == 0:
+                log.warning("send failed (%d so far): %s", self.tx_errors, exc)
+
+    def _publish(self, stream: str, t: float, **fields: object) -> None:
+        if self.tel is not None:
+            self.tel.publish(stream, t, **fields)
+
+    def _command(self, clock: SimClock) -> Command | None:
+        rec = self.listener.get("HeatCmd")
+        if rec is None:
+            return None
+        if rec.rx_time != self._last_cmd_rx:
+            self._last_cmd_rx = rec.rx_time
+            self._cmd_seq += 1
+        s = rec.frame.signals
+        return Command(u1=float(s["Tf1_cmd"]), u2=float(s["Tf2_cmd"]),
+                       ctrl_state=int(s["CtrlState"]), t_rx=clock.sim(rec.rx_time),
+                       seq=self._cmd_seq)
+
+    def _plant_command(self, t: float) -> None:
+        rec = self.listener.get("PlantCommand")
+        if rec is None or rec.rx_time == self._last_plantcmd_rx:
+            return
+        self._last_plantcmd_rx = rec.rx_time
+        cmd = int(rec.frame.signals["Command"])
+        if cmd == RESET_INTERLOCK:
+            self.supervisor.reset_interlock(t)
+        elif cmd == RESET_WATCHDOG:
+            log.info("t=%.3f s: PlantCommand reset_watchdog received", t)
+
+    # ------------------------------------------------------------------ the tick
+    def _tick(self, tick: Tick) -> None:
+        assert self._clock is not None
+        idx = tick.index
+        t = idx * self.step_s
+        if self.duration is not None and t >= self.duration:
+            self.stop.set()
+            return
+        st = self.plant.state
+        self._plant_command(t)
+        u = self.supervisor.update(t, self._command(self._clock), (st.x1, st.x2))
+        self._applied = u
+        mode = self.supervisor.mode
+        if self.control_start is None and self.supervisor.armed:
+            self.control_start = t
+        if mode != self._last_mode:
+            self._publish("events", t, event=f"plant mode {self._last_mode.name} -> {mode.name}")
+            self._last_mode = mode
+        # Sample and broadcast x(t), then integrate [t, t + dt) with u held.
+        m1, m2 = self.sensor.read(st.x1, 0), self.sensor.read(st.x2, 1)
+        status = SENSOR_OK
+        if not (T_MIN <= m1 <= T_MAX and T_MIN <= m2 <= T_MAX) or not (
+                math.isfinite(m1) and math.isfinite(m2)):
+            status = SENSOR_OUT_OF_RANGE
+            m1 = min(max(m1, T_MIN), T_MAX) if math.isfinite(m1) else T_MIN
+            m2 = min(max(m2, T_MIN), T_MAX) if math.isfinite(m2) else T_MIN
+        self._send(self.enc["PlantTemps"].encode(SensorStatus=status, dT1=m1, dT2=m2))
+        if idx % self.every["PlantStatus"] == 0:
+            self._send(self.enc["PlantStatus"].encode(
+                PlantMode=int(mode), Tf1_act=_clamp_w(st.w1), Tf2_act=_clamp_w(st.w2)))
+        if idx % self.every["PlantClock"] == 0:
+            self._send(self.enc["PlantClock"].encode(
+                ClockFlags=0, SimTime=min(t, 4294967.295),
+                RxRejected=min(self.listener.rejected, 65535)))
+        if idx % self.every["PlantSession"] == 0:
+            cs = self.control_start
+            self._send(self.enc["PlantSession"].encode(
+                SessionFlags=0 if cs is None else 1,
+                ControlStart=0.0 if cs is None else min(cs, 4294967.295)))
+        if self.trace is not None:
+            for k, v in (("t", t), ("x1", st.x1), ("x2", st.x2), ("w1", st.w1), ("w2", st.w2),
+                         ("u1", u[0]), ("u2", u[1]), ("m1", m1), ("m2", m2),
+                         ("mode", float(mode))):
+                self.trace[k].append(v)
+        self._publish("state", t, dT1=st.x1, dT2=st.x2, dT1_meas=m1, dT2_meas=m2, Tf1=st.w1,
+                      Tf2=st.w2, Tf1_cmd=u[0], Tf2_cmd=u[1], mode=int(mode),
+                      watchdog=mode is PlantMode.WATCHDOG_TRIPPED)
+        if t - self._last_bus_pub >= 1.0:
+            self._last_bus_pub = t
+            self._publish("bus", t, **self.counters())
+        if idx == 0 and self.ready_file is not None:
+            write_atomic(self.ready_file, f"{time.time()}\n")
+            log.info("emulator ready: broadcasting on %s", self.bus.channel_info)
+        dt = (idx + 1 - self._last_index) * self.step_s if idx else self.step_s
+        self._last_index = idx + 1
+        self.plant.step(dt, u[0], u[1], t=t)
+
+    def counters(self) -> dict[str, int]:
+        rej = self.listener.rejects()
+        return {
+            "rx_ok": self.listener.accepted,
+            "rx_ignored": self.listener.ignored,
+            "rx_bad_crc": rej.get("BadCrc", 0),
+            "rx_bad_counter": rej.get("BadCounter", 0),
+            "rx_bad_length": rej.get("BadLength", 0),
+            "rx_out_of_range": rej.get("OutOfRange", 0),
+            "rx_unknown": rej.get("UnknownFrame", 0),
+            "rx_other": sum(v for k, v in rej.items() if k not in (
+                "BadCrc", "BadCounter", "BadLength", "OutOfRange", "UnknownFrame")),
+            "tx_frames": self.tx_frames,
+            "tx_errors": self.tx_errors,
+        }
+
+    def run(self) -> dict[str, object]:
+        failed = apply_realtime(**self.rig.realtime.model_dump())
+        for f in failed:
+            log.info("real-time setting not applied (running without): %s", f)
+        loop = FixedRateLoop(self.step_s / self.speed, name="emulator")
+        notifier = can.Notifier(self.bus, [self.listener], timeout=0.05)
+        self._clock = SimClock(self.speed)
+        loop_start = time.monotonic()
+        self._clock.start = loop_start + loop.period  # tick 0 is one period after start
+        try:
+            loop.run(self._tick, self.stop)
+        finally:
+            notifier.stop()
+        st = self.plant.state
+        lat = loop.lateness.summary()
+        summary: dict[str, object] = {
+            "sim_time_s": self._last_index * self.step_s,
+            "mode": self.supervisor.mode.name,
+            "watchdog_trips": self.supervisor.trips,
+            "interlocks": self.supervisor.interlocks,
+            "dT1": st.x1, "dT2": st.x2, "Tf1": st.w1, "Tf2": st.w2,
+            "applied": list(self._applied),
+            "control_start": self.control_start,
+            "cycles": loop.cycles, "overruns": loop.overruns,
+            "lateness_p50_s": lat[0], "lateness_p99_s": lat[1], "lateness_max_s": lat[2],
+            **self.counters(),
+            "last_reject": self.listener.last_reject,
+        }
+        log.info("emulator stopped at t=%.2f s (mode %s): %s", summary["sim_time_s"],
+                 summary["mode"], ", ".join(f"{k}={v}" for k, v in self.counters().items()))
+        return summary
+
+
+def _clamp_w(w: float) -> float:
+    return min(max(w, -4.0e6), 4.0e6) if math.isfinite(w) else 0.0
+
+
+def main_emulator(*, scenario: Scenario, rig: Rig, bus: can.BusABC, codec: Codec,
+                  telemetry: object | None, speed: float, duration: float | None,
+                  ready_file: Path | None, summary_file: Path | None,
+                  trace_file: Path | None = None, stop: StopFlag | None = None) -> int:
+    from hil import build
+
+    plant = build.true_plant(scenario)
+    emu = Emulator(scenario=scenario, rig=rig, plant=plant, bus=bus, codec=codec,
+                   telemetry=telemetry, speed=speed, duration=duration, stop=stop,
+                   ready_file=ready_file, trace=trace_file is not None)
+    summary = emu.run()
+    write_json(summary_file, summary)
+    if trace_file is not None and emu.trace is not None:
+        import numpy as np
+
+        np.savez(trace_file, control_start=np.nan if emu.control_start is None
+                 else emu.control_start, **{k: np.asarray(v) for k, v in emu.trace.items()})
+    return emu.stop.exit_code
+
+
+__all__ = ["Emulator", "FrameError", "main_emulator"]
