@@ -105,6 +105,7 @@ class Controller:
         self._override = False
         self._mono0 = time.monotonic()
         self._epoch_offset = time.time() - time.monotonic()
+        self._epoch_checked = -math.inf
         self._loop: FixedRateLoop | None = None
         self._last_timing_pub = -math.inf
         self._ready = False
@@ -192,7 +193,9 @@ class Controller:
 
     def _tick(self, tick: Tick) -> None:
         now = tick.wake
-        self._epoch_offset = time.time() - time.monotonic()
+        if now - self._epoch_checked > 1.0:  # a syscall each under UML: not every cycle
+            self._epoch_offset = time.time() - time.monotonic()
+            self._epoch_checked = now
         t = self.plant_time(now)
         temps = self.listener.get("PlantTemps")
         u1 = u2 = 0.0

@@ -37,10 +37,16 @@ class Uncertainty:
     def kappa(self) -> float:
         return abs(1.0 / self.cmin - 1.0 / self.c_hat)
 
+    @property
+    def rel(self) -> float:
+        """κ·ĉ = (cmax - cmin)/(2 cmin): the relative bound D11 = D22, in closed form so
+        it is exactly 1 at the eq. 72 boundary cmax = 3 cmin (no rounding either way)."""
+        return (self.cmax - self.cmin) / (2.0 * self.cmin)
+
 
 @dataclass(frozen=True, slots=True)
 class Bounds:
-    """f̂, B̂ (b12 = 0), F and E (E12 = 0) at one state."""
+    """f̂, B̂ (b12 = 0), F and E (E12 = 0) at one state; ``rel`` = κ·ĉ."""
 
     f1: float
     f2: float
@@ -52,25 +58,31 @@ class Bounds:
     e11: float
     e21: float
     e22: float
+    rel: float
 
 
 def bounds(k: Coeffs, unc: Uncertainty, x1: float, x2: float) -> Bounds:
     """The model at ĉ and the section-3 bounds F, E at ΔT = (x1, x2)."""
-    c_hat, kap = unc.c_hat, unc.kappa
-    f1, f2 = drift(k, x1, x2, c_hat)
-    b11, b21, b22 = input_matrix(k, x1, x2, c_hat)
-    # f and B scale with 1/c, so |f(c) - f(ĉ)| <= κ·|c·f| with c·f independent of c.
-    return Bounds(f1=f1, f2=f2, b11=b11, b21=b21, b22=b22,
-                  F1=kap * c_hat * abs(f1), F2=kap * c_hat * abs(f2),
-                  e11=kap * c_hat * b11, e21=kap * c_hat * b21, e22=kap * c_hat * b22)
+    if not (k.Tamb + x1 > 0.0 and k.Tamb + x2 > 0.0):
+        raise ValueError(f"state dT = ({x1:.3f}, {x2:.3f}) K is at or below absolute zero "
+                         f"(Tamb = {k.Tamb:.2f} K): not a physical kiln state")
+    f1, f2 = drift(k, x1, x2, unc.c_hat)
+    b11, b21, b22 = input_matrix(k, x1, x2, unc.c_hat)
+    # f and B scale with 1/c, so |f(c) - f(ĉ)| <= κ·|c·f| = κ·ĉ·|f̂| (section 3).
+    r = unc.rel
+    return Bounds(f1=f1, f2=f2, b11=b11, b21=b21, b22=b22, F1=r * abs(f1), F2=r * abs(f2),
+                  e11=r * b11, e21=r * b21, e22=r * b22, rel=r)
 
 
 def majorant_2x2(bd: Bounds) -> tuple[float, float, float, float]:
-    """D = E·|B̂⁻¹| for lower-triangular E and B̂: (D11, D12, D21, D22)."""
-    i11 = 1.0 / bd.b11
-    i21 = bd.b21 / (bd.b11 * bd.b22)  # |(B̂⁻¹)21|
-    i22 = 1.0 / bd.b22
-    return bd.e11 * i11, 0.0, bd.e21 * i11 + bd.e22 * i21, bd.e22 * i22
+    """D = E·|B̂⁻¹| (eq. 29) for the kiln's lower-triangular E and B̂: (D11, D12, D21, D22).
+
+    With E = rel·B̂ the diagonal is exactly ``rel`` (written so, not as e11/b11,
+    so the feasibility boundary is not blurred by rounding); the tests check this
+    against the generic :func:`controller.design.majorant`.
+    """
+    d21 = bd.e21 / bd.b11 + bd.e22 * bd.b21 / (bd.b11 * bd.b22)
+    return bd.rel, 0.0, d21, bd.rel
 
 
 def lambda_max_2x2(d11: float, d12: float, d21: float, d22: float) -> float:

@@ -168,7 +168,7 @@ class BusSection(_Strict):
 
 class EmulatorSection(_Strict):
     step_s: Annotated[float, Field(gt=0, le=0.1)] = 0.01
-    watchdog_timeout_s: Pos = 0.5
+    watchdog_timeout_s: Pos = 1.0
     sensor_noise_K: NonNeg = 0.0
     sensor_quant_K: NonNeg = 0.0
     sensor_offset_K: tuple[Finite, Finite] = (0.0, 0.0)

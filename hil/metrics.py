@@ -75,20 +75,23 @@ class Step:
 
 
 def find_step(t: Sequence[float], ref: Sequence[float], *, min_size: float = 1e-6) -> Step | None:
-    """The largest jump of a reference trace (None when the reference never moves)."""
+    """The first movement of a reference trace: a step, or a ramp up to where it stops.
+
+    None when the reference never moves.  ``t`` of a ramp is where it starts.
+    """
     r = np.asarray(ref, dtype=float)
     if r.size < 2:
         return None
-    d = np.diff(r)
-    i = int(np.argmax(np.abs(d)))
-    if abs(d[i]) < min_size:
-        # A ramp: take start and end of the whole movement.
-        moved = np.flatnonzero(np.abs(r - r[0]) > min_size)
-        if moved.size == 0:
-            return None
-        j = int(moved[0])
-        return Step(t=float(t[j - 1] if j > 0 else t[0]), before=float(r[0]), after=float(r[-1]))
-    return Step(t=float(t[i + 1]), before=float(r[i]), after=float(r[i + 1]))
+    moved = np.flatnonzero(np.abs(r - r[0]) > min_size)
+    if moved.size == 0:
+        return None
+    i0 = int(moved[0])
+    d = np.abs(np.diff(r[i0:]))
+    still = np.flatnonzero(d <= min_size)
+    j = i0 + int(still[0]) if still.size else r.size - 1
+    t0 = float(t[i0]) if d.size and i0 + 1 < r.size and abs(r[i0 + 1] - r[i0]) <= min_size \
+        else float(t[i0 - 1] if i0 > 0 and j > i0 else t[i0])
+    return Step(t=t0, before=float(r[0]), after=float(r[j]))
 
 
 def _first_crossing(t: np.ndarray, y: np.ndarray, level: float, sign: float) -> float:

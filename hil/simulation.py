@@ -74,7 +74,11 @@ def simulate(sc: Scenario, *, force: bool = False, sigma_override: float | None 
         st = plant.state
         r1, r1d = refs.at(0, t)
         r2, r2d = refs.at(1, t)
-        out = smc.step(st.x1, st.x2, r1, r2, r1d, r2d)
+        try:
+            out = smc.step(st.x1, st.x2, r1, r2, r1d, r2d)
+        except (ValueError, ArithmeticError) as exc:
+            why = f"the control law failed at t = {t:.2f} s: {exc}"
+            break
         if out.failing is not None and failing is None:
             failing = out.failing
         u1, u2, _ = safe_command(out.u1, out.u2, limit)

@@ -9,6 +9,7 @@ goes to its own log file in the run directory; the tail is quoted when it dies.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -124,10 +125,8 @@ class Supervisor:
         """Signal a child and wait up to the grace period; then kill it."""
         assert child.proc is not None
         if child.proc.poll() is None:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(child.proc.pid, sig)
-            except ProcessLookupError:
-                pass
             if self.wait(child, self.grace) is None:
                 log.warning("%s did not stop within %.0f s: killing it", child.name, self.grace)
                 child.proc.kill()

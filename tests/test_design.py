@@ -122,7 +122,10 @@ def test_generic_equals_fast_path(unc, x1, x2, r1, r2, rd1, rd2, sigma, eps):
     cone = smc(unc, tuning=const_tuning(sigma, eps)).step(x1, x2, r1, r2, rd1, rd2)
     rt = dict(rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose([conv.d11, conv.d12, conv.d21, conv.d22], D.ravel(), **rt)
-    np.testing.assert_allclose(conv.lambda_max, fz.lambda_max, **rt)
+    # The kiln's D is lower triangular with D11 = D22: a defective matrix, whose
+    # eigenvalues LAPACK returns to ~sqrt(machine eps) only; the closed form is exact.
+    np.testing.assert_allclose(conv.lambda_max, fz.lambda_max, rtol=1e-7)
+    np.testing.assert_allclose(conv.lambda_max, max(D[0, 0], D[1, 1]), **rt)
     assert conv.feasible == fz.feasible
     np.testing.assert_allclose([conv.h1, conv.h2], h, **rt)
     np.testing.assert_allclose([conv.k10, conv.k20], k0, **rt)

@@ -105,10 +105,6 @@ def test_find_step_none_and_step():
     assert s.t == pytest.approx(10.0)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "product bug: find_step takes the largest single-sample jump, so a sampled ramp "
-    "reference (ramp_s > 0) is read as a 0.5 K step and rise time/overshoot are wrong; "
-    "its ramp branch only runs when every increment is < 1e-6 K"))
 def test_find_step_ramp():
     t = np.linspace(0, 100, 1001)
     r = np.clip(500 + 5 * (t - 10), 500, 650)  # 30 s ramp 500 -> 650, 0.5 K per sample

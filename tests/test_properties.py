@@ -175,12 +175,12 @@ def test_kiln_feasible_when_cmax_below_3_cmin(cmin, ratio, x1, x2):
     assert out.k10 > 0 and out.k20 > 0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "product bug: at exactly cmax = 3 cmin, D11 = kappa*c_hat*b11*(1/b11) rounds to "
-    "1 - 1ulp for some cmin, so KilnSMC.check accepts a design eq. 72 rules out"))
 def test_kiln_boundary_cmax_equal_3_cmin_refused():
+    # cmin on a 1/8 grid so that 3*cmin is exact in floating point: the pair is then
+    # exactly on the eq. 72 boundary (D11 = 1), which must be refused, not rounded in.
     rng = np.random.default_rng(0)
-    for cmin in rng.uniform(100.0, 3000.0, 200):
+    for cmin in np.round(rng.uniform(100.0, 3000.0, 200) * 8) / 8:
+        assert 3.0 * cmin / 3.0 == cmin
         smc = KilnSMC(kiln=KP, unc=Uncertainty(cmin, 3.0 * cmin), eta=(0.1, 0.1), phi=(1, 1))
         with pytest.raises(InfeasibleDesign):
             smc.check(500.0, 700.0)

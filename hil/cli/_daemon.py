@@ -52,15 +52,23 @@ def load(args: argparse.Namespace) -> Setup:
 
 
 @contextlib.contextmanager
-def opened(args: argparse.Namespace, setup: Setup, *, role: str) -> Iterator[tuple]:
-    """Open bus, codec and telemetry (in that order); close them in reverse."""
+def opened(args: argparse.Namespace, setup: Setup, *, role: str,
+           receive: tuple[str, ...] | None = None) -> Iterator[tuple]:
+    """Open bus, codec and telemetry (in that order); close them in reverse.
+
+    ``receive``: frames to let through the bus's (kernel) filters; None = every frame.
+    """
     from hil.bus import open_bus
     from hil.codec import Codec
 
     codec = Codec()
     b = setup.rig.bus
+    extra = None
+    if receive is not None:
+        extra = {"can_filters": [{"can_id": codec.frame_id(n), "can_mask": 0x7FF,
+                                  "extended": False} for n in receive]}
     bus = open_bus(interface=args.interface or b.interface, channel=args.channel or b.channel,
-                   bitrate=b.bitrate, receive_own_messages=b.receive_own_messages)
+                   bitrate=b.bitrate, receive_own_messages=b.receive_own_messages, extra=extra)
     tel = None
     try:
         if setup.rig.telemetry.enabled and not args.no_telemetry:

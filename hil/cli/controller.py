@@ -23,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.daemon import main_controller
+    from controller.daemon import RECEIVES, main_controller
     from hil.analysis import analyze
     from hil.daemon import StopFlag
     from hil.errors import InfeasibleDesign
@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.force:
             raise InfeasibleDesign(*_failing(res))
         log.warning("running an INFEASIBLE design because of --force: %s", res.failing())
-    with _daemon.opened(args, setup, role="controller") as (bus, codec, tel):
+    with _daemon.opened(args, setup, role="controller", receive=RECEIVES) as (bus, codec, tel):
         return main_controller(scenario=setup.scenario, rig=setup.rig, bus=bus, codec=codec,
                                telemetry=tel, speed=args.speed, forced=args.force,
                                duration=args.duration, ready_file=args.ready_file,

@@ -134,7 +134,7 @@ class Progress:
             print(file=sys.stderr)
 
 
-def run(args: argparse.Namespace) -> int:  # noqa: C901 - one linear procedure
+def run(args: argparse.Namespace) -> int:
     from hil.daemon import StopFlag
     from hil.errors import HilError
     from hil.supervisor import Child, ChildFailed, Supervisor, describe_exit
