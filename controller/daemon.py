@@ -84,6 +84,7 @@ class Controller:
         self.margin = min(c.phase_margin_s, 0.5 * self.period)
         self.limit = scenario.design.command_limit_W
         self.status_every = max(1, round(c.status_period_s / self.T))
+        self.tel_every = max(1, round(1.0 / (rig.telemetry.state_rate_hz * self.T)))
         self.listener = LatestFrames(codec.decoder(RECEIVES))
         self.enc = {n: codec.encoder(n) for n in ("HeatCmd", "CtrlStatus", "CtrlGains",
                                                    "CtrlSliding")}
@@ -110,6 +111,10 @@ class Controller:
         self._last_timing_pub = -math.inf
         self._ready = False
         self.first_control_wall: float | None = None
+        self.slew = c.takeover_slew_W_per_s
+        self._takeover: tuple[float, float] | None = None
+        self._takeover_active = False
+        self.takeovers = 0
 
     # ------------------------------------------------------------------ time
     def rx_mono(self, rec: Received) -> float:
@@ -128,6 +133,10 @@ class Controller:
         if clk is None:
             return (now - self._mono0) * self.speed
         return float(clk.frame.signals["SimTime"]) + (now - self.rx_mono(clk)) * self.speed
+
+    def _plant_clock_known(self) -> bool:
+        return (self.listener.get("PlantClock") is not None
+                and self.listener.get("PlantSession") is not None)
 
     def _scenario_origin(self, t_plant: float) -> float:
         """Where scenario time 0 lies: the plant's control start when it already had a
@@ -213,6 +222,11 @@ class Controller:
                 self._set_state(CtrlState.SAFE, Fault.SENSOR_STALE, t)
             elif int(sig["SensorStatus"]) != 0:
                 self._set_state(CtrlState.SAFE, Fault.SENSOR_INVALID, t)
+            elif self.t0 is None and not self._plant_clock_known():
+                # The scenario origin lies on the plant's clock and a restart resumes the
+                # plant's session: wait (zero heat) for PlantClock and PlantSession, at
+                # most one status period after the first temperatures.
+                self._set_state(CtrlState.WAITING, Fault.NONE, t)
             else:
                 if fresh:
                     self._align(tick, rx)
@@ -240,6 +254,9 @@ class Controller:
                         self._set_state(CtrlState.RUNNING, Fault.NONE, t)
         if self.state is not CtrlState.RUNNING:
             u1 = u2 = 0.0
+            self._takeover = None
+        else:
+            u1, u2 = self._bumpless(u1, u2)
         self._u = (u1, u2)
         self._out = out
         self._send(self.enc["HeatCmd"].encode(CtrlState=int(self.state), Tf1_cmd=u1, Tf2_cmd=u2))
@@ -247,7 +264,8 @@ class Controller:
             self.latency.add(time.monotonic() - self.rx_mono(temps))
         if tick.index % self.status_every == 0:
             self._send_status(out)
-        self._publish(t, out)
+        if tick.index % self.tel_every == 0 or self.state is not CtrlState.RUNNING:
+            self._publish(t, out)
         if not self._ready:
             self._ready = True
             if self.ready_file is not None:
@@ -257,6 +275,34 @@ class Controller:
         if (self.duration is not None and self.t0 is not None
                 and t - self.t0 >= self.duration):
             self.stop.set()
+
+    def _bumpless(self, u1: float, u2: float) -> tuple[float, float]:
+        """Bumpless takeover: on entering RUNNING, start from the heat the plant delivers
+        (PlantStatus) and slew towards the law's command at ``takeover_slew_W_per_s``
+        until it is reached; from then on the law alone.  Bounds the command jump of a
+        (re)started controller to slew x T per cycle."""
+        if self.slew <= 0:
+            return u1, u2
+        if self._takeover is None:
+            st = self.listener.get("PlantStatus")
+            if st is None:
+                self._takeover = (u1, u2)  # nothing known about the plant: use the law
+            else:
+                self._takeover = (float(st.frame.signals["Tf1_act"]),
+                                  float(st.frame.signals["Tf2_act"]))
+            self._takeover_active = True
+            self.takeovers += 1
+        if not self._takeover_active:
+            return u1, u2
+        step = self.slew * self.T
+        p1, p2 = self._takeover
+        n1 = p1 + min(max(u1 - p1, -step), step)
+        n2 = p2 + min(max(u2 - p2, -step), step)
+        self._takeover = (n1, n2)
+        if n1 == u1 and n2 == u2:
+            self._takeover_active = False
+            log.info("takeover complete: the law is in charge")
+        return n1, n2
 
     def _send_status(self, out: ControlOutput | None) -> None:
         flags = FLAG_FORCED if self.forced else 0
@@ -327,6 +373,7 @@ class Controller:
             "sim_time_s": self.plant_time(time.monotonic()),
             **self.timing(),
             "infeasible_cycles": self.infeasible_cycles,
+            "takeovers": self.takeovers,
             "saturated_cycles": self.saturated_cycles,
             "tx_frames": self.tx_frames, "tx_errors": self.tx_errors,
             "rx_ok": self.listener.accepted, "rx_rejected": self.listener.rejected,

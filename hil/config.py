@@ -188,10 +188,12 @@ class ControllerSection(_Strict):
     stale_timeout_s: Pos = 0.1  # sim s: temperatures older than this -> SAFE, zero heat
     status_period_s: Pos = 0.1  # sim s: CtrlStatus/CtrlGains/CtrlSliding
     phase_margin_s: Annotated[float, Field(ge=0, le=0.1)] = 0.0003  # wall s after PlantTemps
+    takeover_slew_W_per_s: NonNeg = 50_000.0  # bumpless takeover rate; 0 = off
 
 
 class TelemetrySection(_Strict):
     enabled: bool = True
+    state_rate_hz: Annotated[float, Field(gt=0, le=10000)] = 50.0  # sim: plant/controller state
     zenoh_config: str = "zenoh-peer.json5"
     queue_size: Annotated[int, Field(ge=16, le=1_000_000)] = 4096
 

@@ -25,7 +25,7 @@ from hil.config import Rig, Scenario
 from hil.daemon import SimClock, StopFlag, write_atomic, write_json
 from hil.errors import FrameError
 from hil.loop import FixedRateLoop, Tick, apply_realtime
-from plant_emulator.model import Plant, steady_state_input
+from plant_emulator.model import Plant, PlantState, steady_state_input
 from plant_emulator.supervisor import Command, PlantMode, PlantSupervisor
 
 log = logging.getLogger("plant_emulator")
@@ -83,7 +83,7 @@ class Emulator:
                       for n in ("PlantStatus", "PlantClock", "PlantSession")}
         self.tx_frames = 0
         self.tx_errors = 0
-        self.rx_seen = 0
+        self.tel_every = max(1, round(1.0 / (rig.telemetry.state_rate_hz * self.step_s)))
         self._cmd_seq = 0
         self._last_cmd_rx: float | None = None
         self._last_plantcmd_rx: float | None = None
@@ -141,7 +141,7 @@ class Emulator:
         if self.duration is not None and t >= self.duration:
             self.stop.set()
             return
-        st = self.plant.state
+        st = self._catch_up(idx)
         self._plant_command(t)
         u = self.supervisor.update(t, self._command(self._clock), (st.x1, st.x2))
         self._applied = u
@@ -177,18 +177,30 @@ class Emulator:
                          ("u1", u[0]), ("u2", u[1]), ("m1", m1), ("m2", m2),
                          ("mode", float(mode))):
                 self.trace[k].append(v)
-        self._publish("state", t, dT1=st.x1, dT2=st.x2, dT1_meas=m1, dT2_meas=m2, Tf1=st.w1,
-                      Tf2=st.w2, Tf1_cmd=u[0], Tf2_cmd=u[1], mode=int(mode),
-                      watchdog=mode is PlantMode.WATCHDOG_TRIPPED)
+        if idx % self.tel_every == 0:
+            self._publish("state", t, dT1=st.x1, dT2=st.x2, dT1_meas=m1, dT2_meas=m2, Tf1=st.w1,
+                          Tf2=st.w2, Tf1_cmd=u[0], Tf2_cmd=u[1], mode=int(mode),
+                          watchdog=mode is PlantMode.WATCHDOG_TRIPPED)
         if t - self._last_bus_pub >= 1.0:
             self._last_bus_pub = t
             self._publish("bus", t, **self.counters())
         if idx == 0 and self.ready_file is not None:
             write_atomic(self.ready_file, f"{time.time()}\n")
             log.info("emulator ready: broadcasting on %s", self.bus.channel_info)
-        dt = (idx + 1 - self._last_index) * self.step_s if idx else self.step_s
         self._last_index = idx + 1
-        self.plant.step(dt, u[0], u[1], t=t)
+        self.plant.step(self.step_s, u[0], u[1], t=t)
+
+    def _catch_up(self, idx: int) -> PlantState:
+        """After skipped ticks (an overrun), integrate the missed interval with the heat
+        that was being applied (it stays applied until a tick changes it), so that the
+        state sampled and broadcast at tick ``idx`` is x(idx * step_s) and a new command
+        acts from then on, not retroactively over the missed interval."""
+        missed = idx - self._last_index
+        if missed > 0:
+            self.plant.step(missed * self.step_s, *self._applied,
+                            t=self._last_index * self.step_s)
+            self._last_index = idx
+        return self.plant.state
 
     def counters(self) -> dict[str, int]:
         rej = self.listener.rejects()

@@ -25,18 +25,26 @@ from hil import PROJECT_ROOT
 
 log = logging.getLogger("hil.up")
 
+NATIVE_SPEED = 10.0
+SANDBOX_SPEED = 4.0
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("up", help="run the whole rig (emulator, controller, recorder)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, metavar="RIG.toml")
     p.add_argument("--scenario", default="paper-set2", metavar="NAME_OR_PATH")
-    p.add_argument("--speed", type=float, default=10.0, metavar="N",
-                   help="simulated seconds per wall second (default 10)")
+    p.add_argument("--speed", type=float, default=None, metavar="N",
+                   help=f"simulated seconds per wall second (default {NATIVE_SPEED:g} on native "
+                   f"vcan, {SANDBOX_SPEED:g} in the sandbox, whose single emulated CPU "
+                   "sustains less)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="simulated seconds of control (default: the scenario's duration_s)")
     p.add_argument("--record", type=Path, metavar="FILE.rrd", help="record the run to Rerun")
     p.add_argument("--live", action="store_true", help="also show the recording live")
+    p.add_argument("--tap", action="store_true",
+                   help="also run the passive bus tap (decoded frames into the recording, "
+                   "raw trace to <run-dir>/bus.log)")
     p.add_argument("--bus", choices=["auto", "native", "sandbox"], default="auto")
     p.add_argument("--channel", default=None, help="CAN channel (default: the rig file's)")
     p.add_argument("--force", action="store_true", help="run an infeasible design anyway")
@@ -60,7 +68,7 @@ def _validate(args: argparse.Namespace):
     if rig.telemetry.enabled and not zc.exists():
         raise ConfigError(f"{args.config or 'config/rig.toml'}: key 'telemetry.zenoh_config': "
                           f"{zc} not found")
-    if not args.speed > 0 or args.speed > 1000:
+    if args.speed is not None and (not args.speed > 0 or args.speed > 1000):
         raise ConfigError(f"--speed: {args.speed} outside (0, 1000]")
     if args.record is not None and args.record.suffix != ".rrd":
         raise ConfigError(f"--record: {args.record} should end in .rrd")
@@ -105,6 +113,11 @@ def _in_sandbox(argv: list[str], args: argparse.Namespace) -> int:
         i = inner.index("--bus")
         del inner[i:i + 2]
     inner += ["--bus", "native"]
+    if args.speed is None:
+        inner += ["--speed", str(SANDBOX_SPEED)]
+    elif args.speed > SANDBOX_SPEED * 1.5:
+        log.warning("--speed %g in the sandbox: its single emulated CPU sustains about %g; "
+                    "expect overruns and stale-data trips", args.speed, SANDBOX_SPEED)
     log.info("no vcan on this kernel: running the rig inside the UML sandbox")
     return run_in_sandbox(inner, cwd=Path.cwd(), timeout=None)
 
@@ -135,6 +148,7 @@ class Progress:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.config import zenoh_config_path
     from hil.daemon import StopFlag
     from hil.errors import HilError
     from hil.supervisor import Child, ChildFailed, Supervisor, describe_exit
@@ -146,6 +160,8 @@ def run(args: argparse.Namespace) -> int:
     if mode == "sandbox" and os.environ.get("KILN_HIL_SANDBOX") != "1":
         return _in_sandbox(sys.argv[1:] if args is not None else [], args)
 
+    if args.speed is None:
+        args.speed = SANDBOX_SPEED if os.environ.get("KILN_HIL_SANDBOX") == "1" else NATIVE_SPEED
     stop = StopFlag().install()
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = args.run_dir or PROJECT_ROOT / "out" / "runs" / f"{stamp}-{sc.name}"
@@ -165,9 +181,19 @@ def run(args: argparse.Namespace) -> int:
         if rec is not None:
             rec.parent.mkdir(parents=True, exist_ok=True)
             r = Child("recorder", [*py, "record", "--out", str(rec), "--rig", rig.rig.name,
+                                   "--zenoh", str(zenoh_config_path(rig)),
                                    "--ready-file", str(run_dir / "recorder.ready"),
                                    *(["--live"] if args.live else [])], run_dir)
             sup.start(r, ready_timeout=ready_timeout)
+        if args.tap:
+            tp = Child("tap", [*py, "tap", "--speed", str(args.speed), "--channel", channel,
+                               "--every", "10",
+                               "--log", str(run_dir / "bus.log"), "--rig", rig.rig.name],
+                       run_dir)
+            tp.argv = [*tp.argv, "--ready-file", str(tp.ready_file), "--summary",
+                       str(tp.summary_file),
+                       *(["--config", str(args.config)] if args.config else [])]
+            sup.start(tp, ready_timeout=ready_timeout)
         em = Child("emulator", [*py, "emulator", *common], run_dir)
         em.argv = [*em.argv, "--ready-file", str(em.ready_file), "--summary", str(em.summary_file)]
         sup.start(em, ready_timeout=ready_timeout)
@@ -195,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, object] = {"scenario": sc.name, "speed": args.speed, "bus": mode,
                                  "channel": channel, "run_dir": str(run_dir),
                                  "exit_codes": codes, "wall_s": time.time() - t_start}
-    for name in ("emulator", "controller"):
+    for name in ("emulator", "controller", "tap"):
         f = run_dir / f"{name}.json"
         if f.exists():
             report[name] = json.loads(f.read_text())

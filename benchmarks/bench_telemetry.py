@@ -1,0 +1,132 @@
+"""Telemetry -> `hil record` -> .rrd: samples lost, recorder CPU, file size per simulated hour.
+
+    python benchmarks/bench_telemetry.py [--seconds 10] [--rates 100,1000]
+
+For each rate, two streams (plant/state with 10 fields, controller/state with 21
+fields incl. a list of 4) are published at that rate each, in real time, over
+loopback to a `hil record` subprocess on free ports.  Sim time advances with wall
+time, so bytes per simulated hour = file size * 3600 / seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from hil import CONFIG_DIR
+from hil.review import read_scalars
+from hil.telemetry import ROLES, Telemetry, open_session
+
+HIL = "import sys; from hil.cli import main; sys.exit(main())"
+
+
+def peer_config(directory: Path) -> Path:
+    socks = [socket.socket() for _ in ROLES]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    text = (CONFIG_DIR / "zenoh-peer.json5").read_text()
+    for role, s in zip(ROLES, socks, strict=True):
+        text = re.sub(rf'{role}: "tcp/127\.0\.0\.1:\d+"',
+                      f'{role}: "tcp/127.0.0.1:{s.getsockname()[1]}"', text)
+        s.close()
+    path = directory / "zenoh.json5"
+    path.write_text(text)
+    return path
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process from /proc/<pid>/stat."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def plant_fields(i: int) -> dict[str, object]:
+    x = 0.001 * i
+    return {"dT1": x, "dT2": -x, "dT1_meas": x, "dT2_meas": -x, "Tf1": 1e3, "Tf2": 2e3,
+            "Tf1_cmd": 1e3, "Tf2_cmd": 2e3, "mode": 2, "watchdog": False}
+
+
+def controller_fields(i: int) -> dict[str, object]:
+    x = 0.001 * i
+    return {"ref1": 10.0, "ref2": 0.0, "s1": x, "s2": -x, "k1": 1.0, "k2": 1.1, "k10": 1.0,
+            "k20": 1.1, "k1_min": 0.5, "k1_max": 2.0, "sigma": 0.1, "eps": 0.01,
+            "lambda_max": 0.4, "D": [0.1, 0.2, 0.3, 0.4], "F1": 5.0, "F2": 6.0,
+            "feasible": True, "Tf1_cmd": 1e3, "Tf2_cmd": 2e3, "state": 2, "fault": 0}
+
+
+def run_rate(rate: float, seconds: float, directory: Path) -> dict[str, float]:
+    cfg = peer_config(directory)
+    out, ready = directory / f"bench-{int(rate)}.rrd", directory / f"ready-{int(rate)}"
+    env = {**os.environ, "CI": "1"}
+    with (directory / f"record-{int(rate)}.log").open("w") as err:
+        rec = subprocess.Popen([sys.executable, "-c", HIL, "--log-level", "WARNING", "record",
+                                "--out", str(out), "--zenoh", str(cfg), "--ready-file",
+                                str(ready)], stderr=err, env=env)
+    try:
+        while not ready.exists():
+            if rec.poll() is not None:
+                raise SystemExit(f"recorder exited with {rec.returncode}")
+            time.sleep(0.05)
+        with open_session(cfg, role="plant") as session:
+            plant = Telemetry(session, source="plant", queue_size=65536)
+            ctl = Telemetry(session, source="controller", queue_size=65536)
+            for tel in (plant, ctl):
+                tel.wait_for_subscribers("state", timeout=10)
+            n = int(rate * seconds)
+            cpu0, spent = cpu_seconds(rec.pid), 0.0
+            t0 = time.perf_counter()
+            for i in range(n):
+                due = t0 + i / rate
+                delay = due - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                c0 = time.perf_counter()
+                plant.publish("state", i / rate, **plant_fields(i))
+                ctl.publish("state", i / rate, **controller_fields(i))
+                spent += time.perf_counter() - c0
+            plant.close(timeout=10)
+            ctl.close(timeout=10)
+            time.sleep(1.0)
+            cpu = cpu_seconds(rec.pid) - cpu0
+        rec.send_signal(signal.SIGTERM)
+        rec.wait(60)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+    counts = {e: s[0].size for e, s in
+              read_scalars(out, ["/plant/state/dT1", "/controller/state/ref1"]).items()}
+    recorded = sum(counts.values())
+    return {
+        "rate_hz": rate, "published": 2 * n, "dropped_at_publisher": plant.dropped + ctl.dropped,
+        "lost": 2 * n - recorded, "recorder_cpu_pct": 100.0 * cpu / seconds,
+        "publish_us": 1e6 * spent / (2 * n),
+        "rrd_MB_per_sim_hour": out.stat().st_size * 3600.0 / seconds / 1e6,
+        "recorder_rc": rec.returncode,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--rates", default="100,1000", help="comma-separated rates in Hz")
+    args = parser.parse_args()
+    print(f"{'rate':>6} {'published':>9} {'pub drop':>8} {'lost':>6} {'rec CPU':>8} "
+          f"{'publish':>9} {'rrd/sim h':>10} {'rc':>3}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for rate in (float(r) for r in args.rates.split(",")):
+            r = run_rate(rate, args.seconds, Path(tmp))
+            print(f"{r['rate_hz']:>5.0f}Hz {r['published']:>9} {r['dropped_at_publisher']:>8} "
+                  f"{r['lost']:>6} {r['recorder_cpu_pct']:>7.1f}% {r['publish_us']:>7.1f}us "
+                  f"{r['rrd_MB_per_sim_hour']:>8.1f}MB {r['recorder_rc']:>3}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

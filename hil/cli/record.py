@@ -1,0 +1,157 @@
+"""``hil record``: record a rig's telemetry into an .rrd file (optionally watch it live)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+from urllib.parse import quote
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("record", help="record telemetry into an .rrd file",
+                              description=__doc__)
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.rrd",
+                   help="recording to write (overwritten)")
+    p.add_argument("--live", action="store_true",
+                   help="also show it live: native viewer with a display, else a web viewer "
+                   "on 127.0.0.1 (URL printed)")
+    p.add_argument("--rig", default=None, help="rig name (default: kiln)")
+    p.add_argument("--zenoh", type=Path, default=None, metavar="CONFIG",
+                   help="Zenoh JSON5 config (default: config/zenoh-peer.json5)")
+    p.add_argument("--ready-file", type=Path, default=None, metavar="PATH",
+                   help="write this file once subscribed (removed on exit)")
+    p.set_defaults(func=run)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _rerun_cli() -> str:
+    """The rerun binary itself (the venv's ``rerun`` script would only wrap it in a child)."""
+    if os.environ.get("RERUN_CLI_PATH"):
+        return os.environ["RERUN_CLI_PATH"]
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.submodule_search_locations:
+        exe = Path(next(iter(spec.submodule_search_locations))) / "rerun"
+        if exe.exists():
+            return str(exe)
+    exe = Path(sys.executable).with_name("rerun")
+    return str(exe) if exe.exists() else (shutil.which("rerun") or "rerun")
+
+
+class LiveViewer:
+    """A gRPC server sink on loopback plus a viewer process connected to it.
+
+    The recording streams to its own server (``sink``), so a viewer closed or
+    killed mid-run costs nothing; the viewer is native when a display exists,
+    else a web viewer served on 127.0.0.1 (``url``).
+    """
+
+    def __init__(self) -> None:
+        import rerun as rr
+
+        from hil.errors import HilError
+
+        grpc = _free_port()
+        self.sink: Any = rr.GrpcServerSink(bind_ip="127.0.0.1", port=grpc)
+        proxy = f"rerun+http://127.0.0.1:{grpc}/proxy"
+        args = [_rerun_cli(), "--bind", "127.0.0.1"]
+        self.url: str | None = None
+        if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+            args += ["--port", str(_free_port())]
+        else:
+            web = _free_port()
+            args += ["--serve-web", "--web-viewer-port", str(web)]
+            self.url = f"http://127.0.0.1:{web}/?url={quote(proxy, safe='')}"
+        try:
+            # Own session: a Ctrl-C in the terminal reaches the recorder only; it stops the
+            # web server itself, and a native window stays open for the user.
+            self.proc = subprocess.Popen([*args, proxy], stdin=subprocess.DEVNULL,
+                                         start_new_session=True)
+        except OSError as exc:
+            raise HilError(f"cannot start the rerun viewer ({args[0]}): {exc}") from exc
+        if self.url is not None:
+            self._wait_listening(web)
+
+    def _wait_listening(self, port: int, timeout: float = 10.0) -> None:
+        from hil.errors import HilError
+
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise HilError(f"the rerun viewer exited with status {self.proc.returncode}")
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                return
+            except OSError:
+                time.sleep(0.1)
+        self.close()
+        raise HilError(f"the rerun viewer did not listen on 127.0.0.1:{port}")
+
+    def close(self) -> None:
+        """Stop a web server; a native viewer window stays open for the user."""
+        if self.url is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.recorder import open_recording, run_recorder
+    from hil.telemetry import DEFAULT_RIG, open_session
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        log.info("recorder: %s, finishing the recording", signal.Signals(signum).name)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+
+    rig = args.rig or DEFAULT_RIG
+    ready_file: Path | None = args.ready_file
+
+    def ready() -> None:
+        if ready_file is not None:
+            tmp = ready_file.with_name(ready_file.name + ".tmp")
+            tmp.write_text(f"{os.getpid()}\n")
+            tmp.replace(ready_file)
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    session = open_session(args.zenoh, role="record")
+    viewer: LiveViewer | None = None
+    try:
+        if args.live:
+            viewer = LiveViewer()
+            if viewer.url:
+                print(f"live web viewer: {viewer.url}", flush=True)
+        rec = open_recording(args.out, extra_sinks=[viewer.sink] if viewer else [])
+        stats = run_recorder(session, rec=rec, rig=rig, stop=stop, on_ready=ready)
+    finally:
+        session.close()
+        if viewer is not None:
+            viewer.close()
+        if ready_file is not None:
+            ready_file.unlink(missing_ok=True)
+    log.info("recorder: wrote %s", args.out)
+    return 1 if (stats.lost or stats.overflow or stats.sink_errors) else 0

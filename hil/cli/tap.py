@@ -1,0 +1,82 @@
+"""``hil tap``: passive bus tap; decoded frames to Zenoh, the raw trace to a CAN log."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger("hil.tap")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tap", help="passive bus tap (decode every frame, log the raw trace)",
+                       description=__doc__)
+    p.add_argument("--config", type=Path, metavar="RIG.toml")
+    p.add_argument("--interface")
+    p.add_argument("--channel")
+    p.add_argument("--speed", type=float, default=1.0, metavar="N",
+                   help="the rig's speed-up, to put frames on the simulated timeline")
+    p.add_argument("--log", type=Path, metavar="FILE.log|.asc|.blf",
+                   help="write the raw trace (candump .log, Vector .asc or .blf)")
+    p.add_argument("--every", type=int, default=1, metavar="N",
+                   help="publish every Nth frame of each ID to Zenoh (the log keeps all)")
+    p.add_argument("--rig", dest="rig_name", metavar="NAME")
+    p.add_argument("--no-telemetry", action="store_true")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
+    p.add_argument("--ready-file", type=Path, metavar="PATH")
+    p.add_argument("--summary", type=Path, metavar="FILE.json")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    import can
+
+    from hil.bus import open_bus
+    from hil.cli._daemon import open_telemetry
+    from hil.codec import Codec
+    from hil.config import load_rig
+    from hil.daemon import StopFlag, write_atomic, write_json
+    from hil.errors import ConfigError
+    from hil.tap import Tap
+
+    stop = StopFlag().install()
+    rig = load_rig(args.config)
+    if args.rig_name:
+        rig = rig.model_copy(update={"rig": rig.rig.model_copy(update={"name": args.rig_name})})
+    if args.log is not None and args.log.suffix not in (".log", ".asc", ".blf"):
+        raise ConfigError(f"--log: {args.log}: use .log (candump), .asc or .blf")
+    codec = Codec()
+    bus = open_bus(interface=args.interface or rig.bus.interface,
+                   channel=args.channel or rig.bus.channel, bitrate=rig.bus.bitrate)
+    tel = None if args.no_telemetry or not rig.telemetry.enabled else open_telemetry(
+        rig, role="tap", source="bus")
+    tap = Tap(codec, tel, speed=args.speed, every=args.every)
+    listeners: list[can.Listener] = [tap]
+    writer = None
+    if args.log is not None:
+        args.log.parent.mkdir(parents=True, exist_ok=True)
+        writer = can.Logger(str(args.log))
+        listeners.append(writer)
+    notifier = can.Notifier(bus, listeners, timeout=0.05)
+    if args.ready_file:
+        write_atomic(args.ready_file, f"{time.time()}\n")
+    log.info("tap ready on %s%s", bus.channel_info, f", logging to {args.log}" if args.log else "")
+    t_end = time.monotonic() + args.duration if args.duration else None
+    try:
+        while not stop.wait(0.1):
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+    finally:
+        notifier.stop()
+        if writer is not None:
+            writer.stop()
+        if tel is not None:
+            tel.close()
+        bus.shutdown()
+    summary = tap.summary()
+    write_json(args.summary, summary)
+    log.info("tap stopped: %d frames, verdicts %s", summary["frames"], summary["verdicts"])
+    return stop.exit_code

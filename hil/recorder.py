@@ -1,0 +1,460 @@
+"""Telemetry -> Rerun recording: parse, batch, and write ``kiln-hil/<rig>/**`` to an .rrd.
+
+Every numeric field ``f`` of ``kiln-hil/<rig>/<source>/<stream>`` becomes the
+scalar entity ``/<source>/<stream>/<f>`` (list fields: ``/<f>/<i>``; strings:
+a text log at ``/<source>/<stream>/<f>``); ``<source>/events`` becomes the text
+log ``/<source>/events``.  Time is the ``sim_time`` timeline (duration, seconds).
+Samples are buffered per entity and written with ``send_columns``.  ``seq`` gaps
+are counted as lost samples; malformed payloads are skipped and counted.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import zenoh
+
+from hil.telemetry import KEY_PREFIX, rig_selector, split_key
+
+log = logging.getLogger(__name__)
+
+SIM_TIME = "sim_time"
+APPLICATION_ID = "kiln-hil"
+RECORDER_EVENTS = "/recorder/events"
+
+
+class MalformedSample(ValueError):
+    """A payload that is not a telemetry sample (not JSON, no ``t``, wrong types)."""
+
+
+@dataclass
+class RecorderStats:
+    """What a recorder saw; ``lost`` counts ``seq`` gaps plus recorder-side overflow."""
+
+    received: int = 0
+    recorded: int = 0
+    malformed: int = 0
+    lost: int = 0
+    overflow: int = 0
+    missed_at_start: int = 0
+    restarts: int = 0
+    sink_errors: int = 0  # the .rrd (or a live sink) could not be written
+    samples: dict[str, int] = field(default_factory=dict)  # per entity path
+
+    def summary(self) -> dict[str, int]:
+        return {k: v for k, v in vars(self).items() if isinstance(v, int)}
+
+
+# --------------------------------------------------------------------------- parsing
+
+Value = float | str
+
+
+def _number(v: object) -> float | None:
+    if v is None:
+        return math.nan
+    if isinstance(v, bool):
+        return float(v)
+    if isinstance(v, int | float):
+        return float(v)
+    return None
+
+
+def parse_sample(payload: bytes) -> tuple[float, int | None, dict[str, object]]:
+    """(t, seq, other fields) of one payload; raises :class:`MalformedSample`."""
+    try:
+        obj = json.loads(payload)
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise MalformedSample(f"not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise MalformedSample(f"not a JSON object but {type(obj).__name__}")
+    t = obj.pop("t", None)
+    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+        raise MalformedSample(f"'t' missing or not a finite number: {t!r}")
+    seq = obj.pop("seq", None)
+    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int) or seq < 0):
+        raise MalformedSample(f"'seq' is not a non-negative integer: {seq!r}")
+    return float(t), seq, obj
+
+
+def flatten_fields(fields: dict[str, object]) -> list[tuple[tuple[str, ...], Value]]:
+    """(entity sub-path, value) pairs: numbers/bools/null -> float, str kept, lists split."""
+    out: list[tuple[tuple[str, ...], Value]] = []
+    for name, v in fields.items():
+        if not name:
+            raise MalformedSample("empty field name")
+        if isinstance(v, str):
+            out.append(((name,), v))
+        elif isinstance(v, list):
+            for i, item in enumerate(v):
+                x = _number(item)
+                if x is None:
+                    raise MalformedSample(f"field {name!r}[{i}] is {type(item).__name__}")
+                out.append(((name, str(i)), x))
+        else:
+            x = _number(v)
+            if x is None:
+                raise MalformedSample(f"field {name!r} is {type(v).__name__}")
+            out.append(((name,), x))
+    return out
+
+
+def event_text(fields: dict[str, object]) -> tuple[str, str]:
+    """(text, level) of an events sample ``{"event": str, ...}``."""
+    event = fields.pop("event", None)
+    if not isinstance(event, str):
+        raise MalformedSample(f"events sample without a string 'event': {event!r}")
+    level = fields.pop("level", "INFO")
+    if not isinstance(level, str):
+        raise MalformedSample(f"'level' is not a string: {level!r}")
+    extra = " ".join(f"{k}={json.dumps(v)}" for k, v in fields.items())
+    return (f"{event} {extra}" if extra else event), level.upper()
+
+
+# --------------------------------------------------------------------------- buffering
+
+
+class _Column:
+    __slots__ = ("kind", "levels", "times", "values")
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind  # "scalar" or "text"
+        self.times: list[float] = []
+        self.values: list[Any] = []
+        self.levels: list[str] = []
+
+
+class _RateLimited:
+    """Logs at most once per ``period`` seconds per kind, with the count suppressed."""
+
+    def __init__(self, period: float = 1.0) -> None:
+        self.period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, kind: str, level: int, msg: str, *args: object) -> None:
+        now = time.monotonic()
+        if now - self._last.get(kind, -math.inf) < self.period:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return
+        n = self._suppressed.pop(kind, 0)
+        self._last[kind] = now
+        log.log(level, msg + (f" (+{n} more like this)" if n else ""), *args)
+
+
+class Recorder:
+    """Turns telemetry samples into Rerun columns on one recording stream.
+
+    ``on_sample``/``on_liveliness`` may be called from any thread and never block;
+    ``pump``, ``flush`` and ``finish`` run on the recorder's own thread.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, *, rig: str, max_pending: int = 1_000_000) -> None:
+        self.rec = rec
+        self.rig = rig
+        self.stats = RecorderStats()
+        self.max_pending = max_pending
+        self._pending: deque[tuple[str, bytes]] = deque()
+        self._presence: deque[tuple[str, bool]] = deque()
+        self._columns: dict[str, _Column] = {}
+        self._paths: dict[tuple[str, tuple[str, ...]], str] = {}
+        self._seq: dict[str, int] = {}
+        self._last_t: dict[str, float] = {}
+        self.say = _RateLimited()
+        self.vanished = threading.Event()
+
+    # -- any thread ---------------------------------------------------------
+
+    def on_sample(self, key: str, payload: bytes) -> None:
+        if len(self._pending) >= self.max_pending:
+            self.stats.overflow += 1
+            self.say("overflow", logging.ERROR, "recorder: backlog of %d samples, dropping",
+                      self.max_pending)
+            return
+        self._pending.append((key, payload))
+
+    def on_liveliness(self, key: str, *, alive: bool) -> None:
+        self._presence.append((key, alive))
+        if not alive:
+            self.vanished.set()
+
+    # -- recorder thread ----------------------------------------------------
+
+    def pump(self) -> int:
+        """Parse everything pending into the column buffers; returns samples handled."""
+        n = 0
+        while self._pending:
+            key, payload = self._pending.popleft()
+            self._ingest(key, payload)
+            n += 1
+        while self._presence:
+            key, alive = self._presence.popleft()
+            self._presence_event(key, alive=alive)
+        return n
+
+    def flush(self) -> None:
+        """Send every buffered column to the recording stream."""
+        for path, col in self._columns.items():
+            if not col.times:
+                continue
+            index = [rr.TimeColumn(SIM_TIME, duration=np.asarray(col.times))]
+            if col.kind == "scalar":
+                data = rr.Scalars.columns(scalars=np.asarray(col.values, dtype=np.float64))
+            else:
+                data = rr.TextLog.columns(text=col.values, level=col.levels)
+            self.rec.send_columns(path, indexes=index, columns=data)
+            col.times, col.values, col.levels = [], [], []
+
+    def finish(self) -> RecorderStats:
+        """Final pump and flush; stores the counters as the ``recorder`` property."""
+        self.pump()
+        self.flush()
+        self.rec.send_property("recorder", rr.AnyValues(**self.stats.summary()))
+        s = self.stats
+        msg = ("recorder: %d samples received, %d recorded, %d lost, %d malformed, "
+               "%d missed before start, %d publisher restarts")
+        args = (s.received, s.recorded, s.lost + s.overflow, s.malformed, s.missed_at_start,
+                s.restarts)
+        bad = s.lost or s.overflow or s.sink_errors
+        log.log(logging.ERROR if bad else logging.INFO, msg, *args)
+        return s
+
+    # -- internals ----------------------------------------------------------
+
+    def _ingest(self, key: str, payload: bytes) -> None:
+        self.stats.received += 1
+        try:
+            _, source, stream = split_key(key)
+            t, seq, fields = parse_sample(payload)
+            if stream == "events":
+                text, level = event_text(fields)
+                rows: list[tuple[str, Value]] = [(self._path(source, (stream,)), text)]
+                levels = [level]
+            else:
+                rows = [(self._path(source, (stream, *sub)), v)
+                        for sub, v in flatten_fields(fields)]
+                levels = []
+            self._check_kinds(rows)
+        except (MalformedSample, ValueError) as exc:
+            self.stats.malformed += 1
+            self.say("malformed", logging.ERROR, "recorder: skipped malformed sample on %s: %s",
+                      key, exc)
+            return
+        self._count_seq(key, seq)
+        self._last_t[source] = t
+        for path, v in rows:
+            col = self._column(path, "text" if isinstance(v, str) else "scalar")
+            col.times.append(t)
+            col.values.append(v)
+            if col.kind == "text":
+                col.levels.append(levels[0] if levels else "INFO")
+            self.stats.samples[path] = self.stats.samples.get(path, 0) + 1
+        self.stats.recorded += 1
+
+    def _path(self, source: str, parts: tuple[str, ...]) -> str:
+        path = self._paths.get((source, parts))
+        if path is None:
+            chunks = [source, *parts[0].split("/"), *parts[1:]]
+            path = "/" + "/".join(rr.escape_entity_path_part(c) for c in chunks)
+            self._paths[(source, parts)] = path
+        return path
+
+    def _check_kinds(self, rows: Iterable[tuple[str, Value]]) -> None:
+        for path, v in rows:
+            col = self._columns.get(path)
+            kind = "text" if isinstance(v, str) else "scalar"
+            if col is not None and col.kind != kind:
+                raise MalformedSample(f"{path} was {col.kind}, now {kind}")
+
+    def _column(self, path: str, kind: str) -> _Column:
+        col = self._columns.get(path)
+        if col is None:
+            col = self._columns[path] = _Column(kind)
+            if kind == "scalar":
+                self.rec.log(path, series_style(path), static=True)
+        return col
+
+    def _count_seq(self, key: str, seq: int | None) -> None:
+        if seq is None:
+            return
+        last = self._seq.get(key)
+        self._seq[key] = seq
+        if last is None:
+            if seq:
+                self.stats.missed_at_start += seq
+                self.say(f"late:{key}", logging.WARNING,
+                          "recorder: %s started at seq %d (published before the recorder "
+                          "joined)", key, seq)
+        elif seq > last + 1:
+            self.stats.lost += seq - last - 1
+            self.say("lost", logging.ERROR, "recorder: %d samples lost on %s (seq %d -> %d)",
+                      seq - last - 1, key, last, seq)
+        elif seq <= last:
+            self.stats.restarts += 1
+            self.stats.missed_at_start += seq
+            log.info("recorder: %s restarted (seq %d -> %d)", key, last, seq)
+
+    def _presence_event(self, key: str, *, alive: bool) -> None:
+        source = key.rsplit("/", 1)[-1]
+        what = "joined" if alive else "left"
+        log.info("recorder: publisher %s %s", source, what)
+        t = self._last_t.get(source, max(self._last_t.values(), default=0.0))
+        col = self._column(RECORDER_EVENTS, "text")
+        col.times.append(t)
+        col.values.append(f"publisher {source} {what}")
+        col.levels.append("INFO" if alive else "WARN")
+
+
+# --------------------------------------------------------------------------- layout
+
+_RED, _ORANGE, _BLUE, _CYAN = (214, 39, 40), (255, 127, 14), (31, 119, 180), (23, 190, 207)
+_GREY, _BLACK, _GREEN, _PURPLE = (127, 127, 127), (30, 30, 30), (44, 160, 44), (148, 103, 189)
+
+#: entity path -> (series name, colour, width); other scalars are named after their field.
+STYLES: dict[str, tuple[str, tuple[int, int, int], float]] = {
+    "/plant/state/dT1": ("ΔT1 true", _RED, 2.0),
+    "/plant/state/dT1_meas": ("ΔT1 measured", _ORANGE, 1.0),
+    "/controller/state/ref1": ("ref1", _BLACK, 1.5),
+    "/plant/state/dT2": ("ΔT2 true", _BLUE, 2.0),
+    "/plant/state/dT2_meas": ("ΔT2 measured", _CYAN, 1.0),
+    "/controller/state/ref2": ("ref2", _BLACK, 1.5),
+    "/controller/state/Tf1_cmd": ("Tf1 commanded (controller)", _GREY, 1.0),
+    "/plant/state/Tf1_cmd": ("Tf1 applied command (plant)", _ORANGE, 1.0),
+    "/plant/state/Tf1": ("Tf1 delivered", _RED, 2.0),
+    "/controller/state/Tf2_cmd": ("Tf2 commanded (controller)", _GREY, 1.0),
+    "/plant/state/Tf2_cmd": ("Tf2 applied command (plant)", _CYAN, 1.0),
+    "/plant/state/Tf2": ("Tf2 delivered", _BLUE, 2.0),
+    "/controller/state/k1": ("k1", _RED, 2.0),
+    "/controller/state/k1_min": ("k1_min (cone)", _GREY, 1.0),
+    "/controller/state/k1_max": ("k1_max (cone)", _GREY, 1.0),
+    "/controller/state/k10": ("k10", _BLACK, 1.0),
+    "/controller/state/k2": ("k2", _BLUE, 2.0),
+    "/controller/state/k20": ("k20", _BLACK, 1.0),
+    "/controller/state/s1": ("s1", _RED, 1.5),
+    "/controller/state/s2": ("s2", _BLUE, 1.5),
+    "/controller/timing/lateness_p99": ("lateness p99", _ORANGE, 1.0),
+    "/controller/timing/lateness_max": ("lateness max", _RED, 1.0),
+    "/controller/timing/compute_p99": ("compute p99", _GREEN, 1.0),
+    "/controller/timing/latency_p99": ("latency p99", _PURPLE, 1.0),
+}
+
+EVENT_LOGS = ["/plant/events", "/controller/events", "/bus/events", "/campaign/events",
+              RECORDER_EVENTS]
+
+
+def series_style(path: str) -> rr.SeriesLines:
+    """The static series styling of one scalar entity."""
+    name, colour, width = STYLES.get(path, (path.rsplit("/", 1)[-1], None, None))
+    if colour is None:
+        return rr.SeriesLines(names=name)
+    return rr.SeriesLines(names=name, colors=colour, widths=width)
+
+
+def blueprint() -> rrb.Blueprint:
+    """The default layout sent with every recording."""
+
+    def ts(name: str, *paths: str) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
+
+    p, c = "/plant/state/", "/controller/state/"
+    t = "/controller/timing/"
+    overview = rrb.Grid(
+        ts("Kiln 1: ΔT1 vs ref1 [K]", p + "dT1", p + "dT1_meas", c + "ref1"),
+        ts("Kiln 2: ΔT2 vs ref2 [K]", p + "dT2", p + "dT2_meas", c + "ref2"),
+        ts("Heat 1: commanded vs delivered [W]", c + "Tf1_cmd", p + "Tf1_cmd", p + "Tf1"),
+        ts("Heat 2: commanded vs delivered [W]", c + "Tf2_cmd", p + "Tf2_cmd", p + "Tf2"),
+        ts("Gain k1 within its cone", c + "k1", c + "k1_min", c + "k1_max", c + "k10"),
+        ts("Gain k2", c + "k2", c + "k20"),
+        ts("Sliding variables", c + "s1", c + "s2"),
+        ts("Loop timing [s]", *(t + f"{m}_{q}" for m in ("lateness", "compute", "latency")
+                                for q in ("p50", "p99", "max"))),
+        name="Overview",
+    )
+    health = rrb.Grid(
+        ts("Controller design", c + "sigma", c + "eps", c + "lambda_max", c + "D/**",
+           c + "F1", c + "F2"),
+        ts("Controller state / fault / feasible", c + "state", c + "fault", c + "feasible"),
+        ts("Plant mode / watchdog", p + "mode", p + "watchdog"),
+        ts("Plant bus counters", "/plant/bus/**"),
+        ts("Loop overruns and cycles", t + "overruns", t + "cycles"),
+        rrb.TextLogView(name="Events", origin="/", contents=EVENT_LOGS),
+        name="Health",
+    )
+    bus = rrb.TimeSeriesView(name="Bus tap (decoded frames)", origin="/bus")
+    return rrb.Blueprint(rrb.Tabs(overview, health, bus), collapse_panels=False)
+
+
+# --------------------------------------------------------------------------- running
+
+
+def open_recording(out: Path, *, extra_sinks: Iterable[Any] = ()) -> rr.RecordingStream:
+    """A recording stream (not the global one) writing to ``out`` plus ``extra_sinks``."""
+    rec = rr.RecordingStream(APPLICATION_ID)
+    rec.set_sinks(rr.FileSink(str(out)), *extra_sinks, default_blueprint=blueprint())
+    return rec
+
+
+def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
+                 stop: threading.Event, on_ready: Callable[[], None] | None = None,
+                 flush_interval: float = 1.0) -> RecorderStats:
+    """Record ``kiln-hil/<rig>/**`` into ``rec`` until ``stop`` is set; returns the counters.
+
+    Buffers are written (to the stream and through to disk) every ``flush_interval``
+    s and at once when a publisher's liveliness token vanishes.  Longer intervals
+    give larger chunks and smaller files (see docs/telemetry.md).
+    """
+    recorder = Recorder(rec, rig=rig)
+
+    def on_data(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            recorder.on_sample(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_token(sample: zenoh.Sample) -> None:
+        recorder.on_liveliness(str(sample.key_expr), alive=sample.kind == zenoh.SampleKind.PUT)
+
+    sub = session.declare_subscriber(rig_selector(rig), on_data)
+    token_sub = session.liveliness().declare_subscriber(f"{KEY_PREFIX}/{rig}/*", on_token,
+                                                        history=True)
+    try:
+        log.info("recorder ready (subscribed to %s)", rig_selector(rig))
+        if on_ready is not None:
+            on_ready()
+        next_flush = time.monotonic() + flush_interval
+        while not stop.is_set():
+            stop.wait(0.02)
+            recorder.pump()
+            if recorder.vanished.is_set() or time.monotonic() >= next_flush:
+                recorder.vanished.clear()
+                recorder.flush()
+                _flush_sinks(rec, recorder, timeout=5.0)
+                next_flush = time.monotonic() + flush_interval
+    finally:
+        for s in (sub, token_sub):
+            try:
+                s.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("undeclare: %s", exc)
+        stats = recorder.finish()
+        _flush_sinks(rec, recorder, timeout=10.0)
+        rec.disconnect()
+    return stats
+
+
+def _flush_sinks(rec: rr.RecordingStream, recorder: Recorder, *, timeout: float) -> None:
+    try:
+        rec.flush(timeout_sec=timeout)
+    except RuntimeError as exc:  # rerun reports a failed sink (disk full, ...) this way
+        recorder.stats.sink_errors += 1
+        recorder.say("sink", logging.ERROR, "recorder: writing the recording failed: %s", exc)

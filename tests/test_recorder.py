@@ -1,0 +1,205 @@
+"""Recorder: payload parsing, counters, and `hil record` end to end as a real process."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from hil import CONFIG_DIR
+from hil.recorder import MalformedSample, Recorder, flatten_fields, open_recording, parse_sample
+from hil.review import read_scalars
+from hil.telemetry import ROLES, Telemetry, open_session
+
+RERUN = Path(sys.executable).with_name("rerun")
+HIL = "import sys; from hil.cli import main; sys.exit(main())"
+
+
+@pytest.fixture(autouse=True)
+def _no_rerun_analytics(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CI", "1")  # rerun: "Analytics disabled on CI"
+
+
+def peer_config(tmp_path: Path) -> Path:
+    """The shipped peer config with the role table moved to free loopback ports."""
+    socks = [socket.socket() for _ in ROLES]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    text = (CONFIG_DIR / "zenoh-peer.json5").read_text()
+    for role, s in zip(ROLES, socks, strict=True):
+        text = re.sub(rf'{role}: "tcp/127\.0\.0\.1:\d+"',
+                      f'{role}: "tcp/127.0.0.1:{s.getsockname()[1]}"', text)
+        s.close()
+    path = tmp_path / "zenoh.json5"
+    path.write_text(text)
+    return path
+
+
+def verify(rrd: Path) -> None:
+    res = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True,
+                         timeout=30)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+class RecorderProcess:
+    """`hil record` as a subprocess, ready once its ready-file exists."""
+
+    def __init__(self, tmp_path: Path, cfg: Path) -> None:
+        self.out = tmp_path / "run.rrd"
+        self.ready = tmp_path / "ready"
+        self.err = tmp_path / "record.log"
+        with self.err.open("w") as err:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", HIL, "record", "--out", str(self.out),
+                 "--zenoh", str(cfg), "--ready-file", str(self.ready)],
+                stderr=err, env={**os.environ, "CI": "1"})
+        deadline = time.monotonic() + 20
+        while not self.ready.exists():
+            assert self.proc.poll() is None, self.err.read_text()
+            assert time.monotonic() < deadline, "recorder never became ready"
+            time.sleep(0.05)
+        assert "recorder ready" in self.err.read_text()
+
+    def stop(self) -> tuple[int, str]:
+        self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(20)
+        return rc, self.err.read_text()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+@pytest.mark.parametrize("payload", [
+    b"not json", b"[1, 2]", b'{"seq": 1, "x": 1.0}', b'{"t": "1.0"}', b'{"t": true}',
+    b'{"t": 1.0, "seq": -1}', b'{"t": NaN}',
+])
+def test_parse_sample_rejects(payload: bytes) -> None:
+    with pytest.raises(MalformedSample):
+        parse_sample(payload)
+
+
+def test_parse_and_flatten() -> None:
+    t, seq, fields = parse_sample(
+        b'{"t": 1.5, "seq": 7, "k1": 2, "ok": true, "D": [1, null], "note": "x", "e": null}')
+    assert (t, seq) == (1.5, 7)
+    flat = dict(flatten_fields(fields))
+    assert flat[("k1",)] == 2.0 and flat[("ok",)] == 1.0 and flat[("D", "0")] == 1.0
+    assert flat[("note",)] == "x"
+    assert all(v != v for v in (flat[("D", "1")], flat[("e",)]))  # null -> NaN
+    for bad in ({"x": {"a": 1}}, {"D": [1, "a"]}, {"D": [[1]]}):
+        with pytest.raises(MalformedSample):
+            flatten_fields(bad)
+
+
+def test_recorder_counts_gaps_restarts_and_malformed(tmp_path: Path) -> None:
+    rec = open_recording(tmp_path / "unit.rrd")
+    r = Recorder(rec, rig="kiln")
+    key = "kiln-hil/kiln/plant/state"
+    for seq in (3, 4, 6, 7, 0, 1):  # late start at 3, one lost (5), restart at 0
+        r.on_sample(key, json.dumps({"t": seq * 0.01, "seq": seq, "dT1": 1.0}).encode())
+    r.on_sample(key, b'{"t": 1.0, "seq": 2, "dT1": "text now"}')  # kind change
+    r.on_sample("kiln-hil/kiln/plant/junk", b"\xff\xfe")
+    r.on_sample("kiln-hil/kiln/controller/events", b'{"t": 0.5, "seq": 0, "event": "start"}')
+    r.on_sample("kiln-hil/kiln/controller/events", b'{"t": 0.6, "seq": 1, "nope": 1}')
+    stats = r.finish()
+    rec.flush()
+    rec.disconnect()
+    assert (stats.received, stats.recorded, stats.malformed) == (10, 7, 3)
+    assert (stats.missed_at_start, stats.lost, stats.restarts) == (3, 1, 1)
+    assert stats.samples == {"/plant/state/dT1": 6, "/controller/events": 1}
+    verify(tmp_path / "unit.rrd")
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+def test_record_end_to_end(tmp_path: Path) -> None:
+    cfg = peer_config(tmp_path)
+    recorder = RecorderProcess(tmp_path, cfg)
+    try:
+        with open_session(cfg, role="plant") as s:
+            plant = Telemetry(s, rig="kiln", source="plant")
+            ctl = Telemetry(s, rig="kiln", source="controller")
+            for tel, stream in ((plant, "state"), (plant, "bus"), (ctl, "state"), (ctl, "events")):
+                assert tel.wait_for_subscribers(stream, timeout=10), stream
+            for i in range(300):  # ~1 kHz plant, 100 Hz controller, 1 Hz-ish bus/events
+                t = i * 1e-3
+                plant.publish("state", t, dT1=0.01 * i, dT2=0.0, Tf1=1.0, Tf2=2.0, mode=1,
+                              watchdog=False)
+                if i % 10 == 0:
+                    ctl.publish("state", t, ref1=1.0, ref2=0.0, D=[0.1, 0.2, 0.3, 0.4],
+                                feasible=True, state=2)
+                if i % 100 == 0:
+                    plant.publish("bus", t, rx_ok=i, rx_bad_crc=0)
+                    ctl.publish("events", t, event="tick", i=i)
+                time.sleep(0.001)
+            for payload in (b"not json", b'{"seq": 0}', b'{"t": 0.1, "x": {"a": 1}}'):
+                s.put("kiln-hil/kiln/plant/junk", payload)
+            plant.close()
+            ctl.close()
+            assert plant.dropped == ctl.dropped == 0
+            time.sleep(0.5)
+        rc, log = recorder.stop()
+    finally:
+        recorder.kill()
+    assert rc == 0, log
+    assert "336 recorded, 0 lost, 3 malformed" in log, log
+    verify(recorder.out)
+    counts = {e: s[0].size for e, s in read_scalars(recorder.out, [
+        "/plant/state/dT1", "/plant/state/watchdog", "/plant/bus/rx_ok",
+        "/controller/state/ref1", "/controller/state/D/3"]).items()}
+    assert counts == {"/plant/state/dT1": 300, "/plant/state/watchdog": 300,
+                      "/plant/bus/rx_ok": 3, "/controller/state/ref1": 30,
+                      "/controller/state/D/3": 30}
+
+
+PUBLISHER = textwrap.dedent("""
+    import sys, time
+    from hil.telemetry import Telemetry, open_session
+    with open_session(sys.argv[1], role="plant") as s, Telemetry(s, source="plant") as tel:
+        tel.wait_for_subscribers("state", timeout=10)
+        i = 0
+        while True:
+            tel.publish("state", i * 0.01, dT1=float(i))
+            i += 1
+            time.sleep(0.005)
+""")
+
+
+def test_record_survives_publisher_sigkill(tmp_path: Path) -> None:
+    cfg = peer_config(tmp_path)
+    recorder = RecorderProcess(tmp_path, cfg)
+    pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, str(cfg)])
+    try:
+        deadline = time.monotonic() + 15
+        while "publisher plant joined" not in recorder.err.read_text():
+            assert time.monotonic() < deadline, recorder.err.read_text()
+            time.sleep(0.05)
+        time.sleep(1.0)
+        pub.send_signal(signal.SIGKILL)
+        pub.wait()
+        time.sleep(0.5)
+        rc, log = recorder.stop()
+    finally:
+        pub.kill()
+        recorder.kill()
+    assert rc == 0, log
+    assert "publisher plant left" in log
+    verify(recorder.out)
+    t, v = read_scalars(recorder.out, ["/plant/state/dT1"])["/plant/state/dT1"]
+    assert t.size > 50
+    assert list(v) == [float(i) for i in range(int(v[0]), int(v[0]) + v.size)]
