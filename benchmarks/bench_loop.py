@@ -362,6 +362,7 @@ def bench_senders(channel: str, rates: list[float], seconds: float, slice_s: flo
     results: dict[float, dict[str, SenderResult]] = {}
     nslices = max(1, math.ceil(seconds / slice_s - 1e-9))
     per = seconds / nslices
+    bcm_error: str | None = None
     try:
         for rate in rates:
             period = 1.0 / rate
@@ -372,9 +373,16 @@ def bench_senders(channel: str, rates: list[float], seconds: float, slice_s: flo
                     w = run_ours(bus, codec, period, per, r[v.key], v)
                     windows.append((v.key, rate, *w))
                     time.sleep(0.05)
-                w = run_bcm(bus, bcm_msg, period, per, r["bcm"])
-                windows.append(("bcm", rate, *w))
-                time.sleep(0.05)
+                if bcm_error is None:
+                    try:
+                        w = run_bcm(bus, bcm_msg, period, per, r["bcm"])
+                    except (OSError, can.CanError) as exc:  # e.g. no can-bcm module
+                        bcm_error = f"{type(exc).__name__}: {exc}"
+                        print(f"(b) send_periodic failed, BCM rows left out: {bcm_error}",
+                              file=sys.stderr)
+                    else:
+                        windows.append(("bcm", rate, *w))
+                    time.sleep(0.05)
     finally:
         bus.shutdown()
         rx.stop()
@@ -387,7 +395,7 @@ def bench_senders(channel: str, rates: list[float], seconds: float, slice_s: flo
     for rate, r in results.items():
         out[f"{rate:g}"] = {k: v.summary(1.0 / rate) for k, v in r.items()}
     out["_receiver"] = {"rcvbuf": rx.rcvbuf, "drain_s": DRAIN_S,  # type: ignore[dict-item]
-                        "slices_per_rate": nslices}
+                        "slices_per_rate": nslices, "bcm_error": bcm_error}
     return out
 
 

@@ -1,7 +1,8 @@
 """The controller daemon: the SMC design at a fixed rate over CAN, a thin shell.
 
-Each cycle: take the newest valid PlantTemps frame (E2E-checked by the
-listener, age-checked here), evaluate the same design as ``hil simulate``
+Each cycle: drain the bus (no receive thread), take the newest valid
+PlantTemps frame (E2E-checked by the listener, age-checked here), evaluate the
+same design as ``hil simulate``
 (:class:`controller.kiln.KilnSMC`), send HeatCmd, and the status frames at
 their cycle time.  States (the DBC's CtrlState table): WAITING until the first
 valid temperatures (zero heat), RUNNING, SAFE when the temperatures are stale
@@ -26,7 +27,7 @@ import can
 from controller.kiln import ControlOutput
 from controller.output import SAT_CLAMPED, SAT_NONFINITE, safe_command
 from hil import build
-from hil.bus import LatestFrames, Received
+from hil.bus import LatestFrames, Received, drain
 from hil.codec import Codec
 from hil.config import Rig, Scenario
 from hil.daemon import StopFlag, write_atomic, write_json
@@ -56,6 +57,7 @@ class Fault(IntEnum):
 
 
 FLAG_FEASIBLE, FLAG_OVERRIDE, FLAG_SATURATED, FLAG_FORCED = 1, 2, 4, 8
+PLANT_RUNNING = 1  # PlantStatus.PlantMode "running": the plant applies our commands
 
 
 def _clip(v: float, lim: float) -> float:
@@ -115,6 +117,8 @@ class Controller:
         self._takeover: tuple[float, float] | None = None
         self._takeover_active = False
         self.takeovers = 0
+        self.plant_watchdog = rig.emulator.watchdog_timeout_s
+        self._left_running: float | None = None  # monotonic s when RUNNING was left
 
     # ------------------------------------------------------------------ time
     def rx_mono(self, rec: Received) -> float:
@@ -201,6 +205,7 @@ class Controller:
             self.realigns += 1
 
     def _tick(self, tick: Tick) -> None:
+        drain(self.bus, self.listener)
         now = tick.wake
         if now - self._epoch_checked > 1.0:  # a syscall each under UML: not every cycle
             self._epoch_offset = time.time() - time.monotonic()
@@ -254,8 +259,17 @@ class Controller:
                         self._set_state(CtrlState.RUNNING, Fault.NONE, t)
         if self.state is not CtrlState.RUNNING:
             u1 = u2 = 0.0
-            self._takeover = None
+            if self._left_running is None:
+                self._left_running = now
+            if self._plant_not_running() or (
+                    (now - self._left_running) * self.speed > self.plant_watchdog):
+                # The plant has dropped (or will have dropped) this controller's commands:
+                # take over bumplessly again when back.  A short stale episode the plant
+                # rides through does not restart the slew: restarting it from the
+                # delivered heat on every blip ratchets the heat down on a busy host.
+                self._takeover = None
         else:
+            self._left_running = None
             u1, u2 = self._bumpless(u1, u2)
         self._u = (u1, u2)
         self._out = out
@@ -275,6 +289,10 @@ class Controller:
         if (self.duration is not None and self.t0 is not None
                 and t - self.t0 >= self.duration):
             self.stop.set()
+
+    def _plant_not_running(self) -> bool:
+        st = self.listener.get("PlantStatus")
+        return st is None or int(st.frame.signals["PlantMode"]) != PLANT_RUNNING
 
     def _bumpless(self, u1: float, u2: float) -> tuple[float, float]:
         """Bumpless takeover: on entering RUNNING, start from the heat the plant delivers
@@ -361,12 +379,8 @@ class Controller:
         for f in failed:
             log.info("real-time setting not applied (running without): %s", f)
         self._loop = FixedRateLoop(self.period, name="controller")
-        notifier = can.Notifier(self.bus, [self.listener], timeout=0.05)
-        try:
-            self._loop.run(self._tick, self.stop)
-            self._final_safe()
-        finally:
-            notifier.stop()
+        self._loop.run(self._tick, self.stop)
+        self._final_safe()
         summary: dict[str, object] = {
             "state": self.state.name, "t0": self.t0,
             "first_control_wall": self.first_control_wall,

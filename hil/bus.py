@@ -252,3 +252,27 @@ class LatestFrames(can.Listener):
 
     def stop(self) -> None:
         """Nothing to release (kept for the Listener interface)."""
+
+
+def drain(bus: can.BusABC, listener: can.Listener, *, limit: int = 10_000) -> int:
+    """Feed every frame waiting in the bus's receive queue to ``listener``; never blocks.
+
+    The daemons call this at the top of each cycle instead of running a
+    :class:`can.Notifier` thread: one thread per process means no thread switch
+    per frame (expensive on a loaded or emulated CPU), and the frames' own receive
+    timestamps (the kernel's on socketcan) still say when each arrived.  At most
+    ``limit`` frames per call, so a babbling node cannot stall a cycle forever;
+    the rest wait in the socket for the next cycle.
+    """
+    n = 0
+    while n < limit:
+        try:
+            msg = bus.recv(timeout=0.0)
+        except can.CanError as exc:
+            listener.on_error(exc)
+            break
+        if msg is None:
+            break
+        listener.on_message_received(msg)
+        n += 1
+    return n

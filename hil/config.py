@@ -173,6 +173,15 @@ class EmulatorSection(_Strict):
     sensor_quant_K: NonNeg = 0.0
     sensor_offset_K: tuple[Finite, Finite] = (0.0, 0.0)
     interlock_dT_K: Pos = 1500.0
+    heat_min_W: tuple[Finite, Finite] = (0.0, 0.0)  # the rig's heat sources: commands are
+    heat_max_W: tuple[Pos, Pos] = (500_000.0, 500_000.0)  # clamped to this rating
+
+    @model_validator(mode="after")
+    def _rating(self) -> EmulatorSection:
+        for i in (0, 1):
+            if not self.heat_min_W[i] < self.heat_max_W[i]:
+                raise ValueError(f"heat_min_W[{i}] must be below heat_max_W[{i}]")
+        return self
     seed: int = 0
 
 
@@ -185,7 +194,7 @@ class RealtimeSection(_Strict):
 
 
 class ControllerSection(_Strict):
-    stale_timeout_s: Pos = 0.1  # sim s: temperatures older than this -> SAFE, zero heat
+    stale_timeout_s: Pos = 0.25  # sim s: temperatures older than this -> SAFE, zero heat
     status_period_s: Pos = 0.1  # sim s: CtrlStatus/CtrlGains/CtrlSliding
     phase_margin_s: Annotated[float, Field(ge=0, le=0.1)] = 0.0003  # wall s after PlantTemps
     takeover_slew_W_per_s: NonNeg = 50_000.0  # bumpless takeover rate; 0 = off

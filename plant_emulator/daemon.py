@@ -3,9 +3,9 @@
 Each tick (``emulator.step_s`` of simulated time): read the newest valid heat
 command, let the supervisor decide what is applied (hold, command, watchdog,
 interlock), broadcast the sampled temperatures, integrate the plant over the
-tick, and broadcast status and clock at their DBC cycle times.  Frames are
-received on python-can's Notifier thread into a listener that E2E-checks them;
-invalid frames are counted by kind and never applied.
+tick, and broadcast status and clock at their DBC cycle times.  Received frames
+are drained from the bus at the top of each tick (no receive thread) into a
+listener that E2E-checks them; invalid frames are counted by kind, never applied.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import can
 
-from hil.bus import LatestFrames
+from hil.bus import LatestFrames, drain
 from hil.codec import Codec
 from hil.config import Rig, Scenario
 from hil.daemon import SimClock, StopFlag, write_atomic, write_json
@@ -83,6 +83,8 @@ class Emulator:
                       for n in ("PlantStatus", "PlantClock", "PlantSession")}
         self.tx_frames = 0
         self.tx_errors = 0
+        self.heat_min, self.heat_max = em.heat_min_W, em.heat_max_W
+        self.cmd_clamped = 0
         self.tel_every = max(1, round(1.0 / (rig.telemetry.state_rate_hz * self.step_s)))
         self._cmd_seq = 0
         self._last_cmd_rx: float | None = None
@@ -141,9 +143,20 @@ class Emulator:
         if self.duration is not None and t >= self.duration:
             self.stop.set()
             return
+        drain(self.bus, self.listener)
         st = self._catch_up(idx)
         self._plant_command(t)
         u = self.supervisor.update(t, self._command(self._clock), (st.x1, st.x2))
+        c1 = min(max(u[0], self.heat_min[0]), self.heat_max[0])
+        c2 = min(max(u[1], self.heat_min[1]), self.heat_max[1])
+        if (c1, c2) != u:
+            self.cmd_clamped += 1
+            if self.cmd_clamped in (1, 100, 10000):
+                log.warning("t=%.3f s: command (%.0f, %.0f) W outside the heat sources' rating "
+                            "[%g, %g] / [%g, %g] W: clamped (%d times so far)", t, u[0], u[1],
+                            self.heat_min[0], self.heat_max[0], self.heat_min[1],
+                            self.heat_max[1], self.cmd_clamped)
+            u = (c1, c2)
         self._applied = u
         mode = self.supervisor.mode
         if self.control_start is None and self.supervisor.armed:
@@ -216,6 +229,7 @@ class Emulator:
                 "BadCrc", "BadCounter", "BadLength", "OutOfRange", "UnknownFrame")),
             "tx_frames": self.tx_frames,
             "tx_errors": self.tx_errors,
+            "cmd_clamped": self.cmd_clamped,
         }
 
     def run(self) -> dict[str, object]:
@@ -223,14 +237,10 @@ class Emulator:
         for f in failed:
             log.info("real-time setting not applied (running without): %s", f)
         loop = FixedRateLoop(self.step_s / self.speed, name="emulator")
-        notifier = can.Notifier(self.bus, [self.listener], timeout=0.05)
         self._clock = SimClock(self.speed)
         loop_start = time.monotonic()
         self._clock.start = loop_start + loop.period  # tick 0 is one period after start
-        try:
-            loop.run(self._tick, self.stop)
-        finally:
-            notifier.stop()
+        loop.run(self._tick, self.stop)
         st = self.plant.state
         lat = loop.lateness.summary()
         summary: dict[str, object] = {

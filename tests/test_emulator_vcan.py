@@ -255,15 +255,25 @@ def crafted_frames(rng: random.Random, n: int) -> list[can.Message]:
     out: list[can.Message] = []
     while len(out) < n:
         kind = rng.random()
-        if kind < 0.35:  # random DLC and payload on a DBC ID
+        if kind < 0.25:  # random DLC and payload on a DBC ID
             arb = rng.choice([heat, heat, pcmd, *dbc_ids])
             data = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 8)))
             if arb == heat and len(data) == 8:
                 d = CODEC.decode_unchecked(can.Message(arbitration_id=arb, data=data,
-                                                                  is_extended_id=False))
+                                                       is_extended_id=False))
                 if d.crc_ok and d.signals["CtrlState"] == 1:
                     data = bytes([data[0] ^ 1]) + data[1:]  # never a valid running command
-        elif kind < 0.7:  # valid CRC, random counter, out of range (Tf1 raw or state)
+        elif kind < 0.4:  # a valid running command with a corrupted CRC
+            arb = heat
+            b = bytearray(rng.getrandbits(64).to_bytes(8, "little"))
+            b[1] = (b[1] & 0x0F) | (1 << 4)  # CtrlState running
+            b[0] = e2e_crc(arb, bytes(b)) ^ rng.randint(1, 255)
+            data = bytes(b)
+        elif kind < 0.55:  # a valid frame cut to a shorter DLC
+            m = waiting if rng.random() < 0.5 else reset
+            k = rng.choice([0, 1, 2, 3, 4, 5, 6, 7])
+            arb, data = m.arbitration_id, bytes(m.data)[:k]
+        elif kind < 0.8:  # valid CRC, random counter, out of range (Tf1 raw or state)
             arb = heat
             word = rng.getrandbits(64)
             if rng.random() < 0.5:
@@ -359,7 +369,7 @@ def test_fuzzed_bus_never_applies_a_command_and_every_frame_is_accounted_for(
         # So each kind of crafted frame reached the checks, many times over.
         for k in ("rx_ok", "rx_bad_crc", "rx_bad_counter", "rx_bad_length",
                   "rx_out_of_range", "rx_ignored", "rx_unknown"):
-            assert summary[k] >= 20, (k, report)
+            assert summary[k] >= 10, (k, report)
     assert summary["rx_other"] == 0, summary["last_reject"]  # no internal/bus errors
     # Not one command applied: no valid frame came from a running controller.
     tr = emu.trace()

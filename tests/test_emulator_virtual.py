@@ -243,11 +243,16 @@ def test_invalid_frames_are_counted_by_kind_and_never_applied(tmp_path: Path) ->
     with emulator(tmp_path, duration=6.0) as run:
         bus = run.bus
         for rnd in range(3):
-            for u in good:  # valid commands keep the plant running between the bad ones
-                send(bus, payload(u), "rx_ok")
-                last_valid = counter
-                counter = (counter + 1) % 15
-            run.wait_sim(0.5 + rnd)  # let a few ticks apply the good command
+            # Valid commands keep the plant running (and its watchdog fed, every 50 ms
+            # of simulated time) between the bursts of bad frames.
+            while True:
+                for u in good:
+                    send(bus, payload(u), "rx_ok")
+                    last_valid = counter
+                    counter = (counter + 1) % 15
+                if run.sim_now() >= 0.5 + rnd:
+                    break
+                time.sleep(0.01)
             # bad CRC (an otherwise valid next frame)
             d = bytearray(payload(bad_values["crc"]))
             d[0] ^= 0x5A
@@ -283,7 +288,7 @@ def test_invalid_frames_are_counted_by_kind_and_never_applied(tmp_path: Path) ->
         while run.sim_now() < 5.6:  # keep the watchdog fed; the run ends at 6 s
             send(bus, payload(good[0]), "rx_ok")
             counter = (counter + 1) % 15
-            time.sleep(0.02)
+            time.sleep(0.01)
     s = run.summary
     tr = run.trace()
     got = {k: s[k] for k in expected}
