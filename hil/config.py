@@ -22,7 +22,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from hil import CONFIG_DIR, SCENARIO_DIR
+from hil import CONFIG_DIR, PROJECT_ROOT, SCENARIO_DIR
 from hil.errors import ConfigError
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -164,6 +164,7 @@ class BusSection(_Strict):
     channel: str | None = "vcan0"
     bitrate: Annotated[int, Field(gt=0, le=1_000_000)] | None = 500_000
     receive_own_messages: bool = False
+    dbc: str = "dbc/kiln_hil.dbc"  # relative to the project root, or absolute
 
 
 class EmulatorSection(_Strict):
@@ -276,6 +277,22 @@ def resolve_scenario(name_or_path: str) -> Path:
 
 def load_scenario(name_or_path: str) -> Scenario:
     return load_scenario_file(resolve_scenario(name_or_path))
+
+
+def dbc_path(rig: Rig) -> Path:
+    p = Path(rig.bus.dbc)
+    return p if p.is_absolute() else PROJECT_ROOT / p
+
+
+def load_codec(rig: Rig, rig_file: Path | None = None):  # -> hil.codec.Codec
+    """The codec for the rig's DBC; a problem names the rig file and key ``bus.dbc``."""
+    from hil.codec import Codec
+
+    try:
+        return Codec(dbc_path(rig))
+    except ConfigError as exc:
+        where = rig_file or CONFIG_DIR / "rig.toml"
+        raise ConfigError(f"{where}: key 'bus.dbc': {exc}") from None
 
 
 def zenoh_config_path(rig: Rig) -> Path:

@@ -78,7 +78,8 @@ class Supervisor:
         self.stop = stop
         self.children: list[Child] = []
 
-    def start(self, child: Child, *, ready_timeout: float = 30.0) -> Child:
+    def spawn(self, child: Child) -> Child:
+        """Start a child without waiting for it (see :meth:`wait_ready`)."""
         child.ready_file.unlink(missing_ok=True)
         fh = child.log_file.open("wb")
         child.proc = subprocess.Popen(list(child.argv), stdout=fh, stderr=subprocess.STDOUT,
@@ -87,8 +88,28 @@ class Supervisor:
         fh.close()
         child.started = time.monotonic()
         self.children.append(child)
+        return child
+
+    def start(self, child: Child, *, ready_timeout: float = 30.0) -> Child:
+        """Start a child and wait until it is ready."""
+        return self.wait_ready(self.spawn(child), ready_timeout=ready_timeout)
+
+    def start_all(self, children: list[Child], *, ready_timeout: float = 30.0) -> None:
+        """Start children together (their start-up costs overlap), then wait for each."""
+        for c in children:
+            self.spawn(c)
+        for c in children:
+            self.wait_ready(c, ready_timeout=ready_timeout)
+
+    def wait_ready(self, child: Child, *, ready_timeout: float = 30.0) -> Child:
         deadline = child.started + ready_timeout
         while not child.ready_file.exists():
+            for other in self.children:  # any child dying ends the wait, not only this one
+                orc = other.returncode
+                if other is not child and orc is not None:
+                    raise ChildFailed(f"{other.name} {describe_exit(orc)} while {child.name} "
+                                      f"was starting; its log ({other.log_file}):\n"
+                                      f"{other.tail()}")
             rc = child.returncode
             if rc is not None:
                 raise ChildFailed(f"{child.name} {describe_exit(rc)} before it was ready; "

@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from hil.config import Rig, Scenario, load_rig, load_scenario, zenoh_config_path
+from hil.config import Rig, Scenario, load_codec, load_rig, load_scenario, zenoh_config_path
 from hil.errors import ConfigError
 
 log = logging.getLogger("hil")
@@ -59,9 +59,8 @@ def opened(args: argparse.Namespace, setup: Setup, *, role: str,
     ``receive``: frames to let through the bus's (kernel) filters; None = every frame.
     """
     from hil.bus import open_bus
-    from hil.codec import Codec
 
-    codec = Codec()
+    codec = load_codec(setup.rig, args.config)
     b = setup.rig.bus
     extra = None
     if receive is not None:

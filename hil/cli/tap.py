@@ -36,8 +36,7 @@ def run(args: argparse.Namespace) -> int:
 
     from hil.bus import open_bus
     from hil.cli._daemon import open_telemetry
-    from hil.codec import Codec
-    from hil.config import load_rig
+    from hil.config import load_codec, load_rig
     from hil.daemon import StopFlag, write_atomic, write_json
     from hil.errors import ConfigError
     from hil.tap import Tap
@@ -48,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         rig = rig.model_copy(update={"rig": rig.rig.model_copy(update={"name": args.rig_name})})
     if args.log is not None and args.log.suffix not in (".log", ".asc", ".blf"):
         raise ConfigError(f"--log: {args.log}: use .log (candump), .asc or .blf")
-    codec = Codec()
+    codec = load_codec(rig, args.config)
     bus = open_bus(interface=args.interface or rig.bus.interface,
                    channel=args.channel or rig.bus.channel, bitrate=rig.bus.bitrate)
     tel = None if args.no_telemetry or not rig.telemetry.enabled else open_telemetry(

@@ -26,7 +26,7 @@ from hil import PROJECT_ROOT
 log = logging.getLogger("hil.up")
 
 NATIVE_SPEED = 10.0
-SANDBOX_SPEED = 4.0
+SANDBOX_SPEED = 2.0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -57,13 +57,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _validate(args: argparse.Namespace):
     """Load and check everything; raise ConfigError/InfeasibleDesign before any start."""
     from hil.analysis import analyze
-    from hil.codec import Codec
-    from hil.config import load_rig, load_scenario, zenoh_config_path
+    from hil.config import load_codec, load_rig, load_scenario, zenoh_config_path
     from hil.errors import ConfigError, InfeasibleDesign
 
     rig = load_rig(args.config)
     sc = load_scenario(args.scenario)
-    Codec()  # the DBC exists, parses, and has every frame/signal the daemons use
+    load_codec(rig, args.config)  # the DBC exists, parses, has every frame/signal used
     zc = zenoh_config_path(rig)
     if rig.telemetry.enabled and not zc.exists():
         raise ConfigError(f"{args.config or 'config/rig.toml'}: key 'telemetry.zenoh_config': "
@@ -195,13 +194,15 @@ def run(args: argparse.Namespace) -> int:
                        *(["--config", str(args.config)] if args.config else [])]
             sup.start(tp, ready_timeout=ready_timeout)
         em = Child("emulator", [*py, "emulator", *common], run_dir)
-        em.argv = [*em.argv, "--ready-file", str(em.ready_file), "--summary", str(em.summary_file)]
-        sup.start(em, ready_timeout=ready_timeout)
+        em.argv = [*em.argv, "--ready-file", str(em.ready_file), "--summary", str(em.summary_file),
+                   "--trace", str(run_dir / "emulator-trace.npz")]
         ct = Child("controller", [*py, "controller", *common, "--duration", str(duration)],
                    run_dir)
         ct.argv = [*ct.argv, "--ready-file", str(ct.ready_file), "--summary",
                    str(ct.summary_file), *(["--force"] if args.force else [])]
-        sup.start(ct, ready_timeout=ready_timeout)
+        # Either order works (the controller waits for the plant's frames), so the two
+        # start together and their start-up costs overlap.
+        sup.start_all([em, ct], ready_timeout=ready_timeout)
         print(f"rig up: {sc.name} at {args.speed:g}x on {channel} ({mode}); logs in {run_dir}",
               file=sys.stderr)
         prog = Progress(duration, args.speed)
