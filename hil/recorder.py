@@ -365,8 +365,13 @@ def series_style(path: str) -> rr.SeriesLines:
 def blueprint() -> rrb.Blueprint:
     """The default layout sent with every recording."""
 
+    # Every plot shows the whole run: the viewer's default follows the time cursor with
+    # a window of about a minute, which hides most of a 200 s run.
+    whole = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                  end=rrb.TimeRangeBoundary.infinite()))
+
     def ts(name: str, *paths: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
+        return rrb.TimeSeriesView(name=name, origin="/", contents=list(paths), axis_x=whole)
 
     p, c = "/plant/state/", "/controller/state/"
     t = "/controller/timing/"
@@ -392,7 +397,7 @@ def blueprint() -> rrb.Blueprint:
         rrb.TextLogView(name="Events", origin="/", contents=EVENT_LOGS),
         name="Health",
     )
-    bus = rrb.TimeSeriesView(name="Bus tap (decoded frames)", origin="/bus")
+    bus = rrb.TimeSeriesView(name="Bus tap (decoded frames)", origin="/bus", axis_x=whole)
     return rrb.Blueprint(rrb.Tabs(overview, health, bus), collapse_panels=False)
 
 
