@@ -85,6 +85,21 @@ def majorant_2x2(bd: Bounds) -> tuple[float, float, float, float]:
     return bd.rel, 0.0, d21, bd.rel
 
 
+#: The majorants :class:`KilnSMC` can design with (``design.bound`` in a scenario).
+BOUNDS = ("eq29", "structured")
+
+
+def majorant_structured_2x2(bd: Bounds) -> tuple[float, float, float, float]:
+    """The exact diagonal majorant D = rel·I when c is the only uncertainty (beyond the paper).
+
+    Every row of (f, B) carries 1/c, so the true plant is B = (ĉ/c)·B̂ and the true
+    Δ = (ĉ/c - 1)·I is diagonal, |Δii| <= ĉ/cmin - 1 = rel.  D21 = 0 instead of
+    eq. 29's positive value: k20 loses the D21·|ẋ1d - f̂1| term of h2 and the cone is
+    unbounded in k1.  Valid only while c is the only uncertain parameter.
+    """
+    return bd.rel, 0.0, 0.0, bd.rel
+
+
 def lambda_max_2x2(d11: float, d12: float, d21: float, d22: float) -> float:
     """Perron root of a non-negative 2x2 matrix (closed form)."""
     return 0.5 * (d11 + d22 + math.sqrt((d11 - d22) ** 2 + 4.0 * d12 * d21))
@@ -159,11 +174,20 @@ class KilnSMC:
     phi: tuple[float, float]
     tuning: ConeTuning = CONVENTIONAL
     sigma_override: float | None = None  # analysis: hold σ at a value (e.g. its max)
+    bound: str = "eq29"  # the majorant D: "eq29" (the paper) or "structured" (D = rel·I)
 
     def __post_init__(self) -> None:
         self._k = Coeffs.of(self.kiln)
         if min(self.phi) <= 0 or min(self.eta) <= 0:
             raise ValueError(f"need phi > 0 and eta > 0, got phi={self.phi}, eta={self.eta}")
+        if self.bound not in BOUNDS:
+            raise ValueError(f"bound must be one of {BOUNDS}, got {self.bound!r}")
+        self._majorant = (majorant_structured_2x2 if self.bound == "structured"
+                          else majorant_2x2)
+
+    def majorant(self, bd: Bounds) -> tuple[float, float, float, float]:
+        """D at the bounds ``bd`` with this design's ``bound`` (eq. 29 or structured)."""
+        return self._majorant(bd)
 
     @property
     def coeffs(self) -> Coeffs:
@@ -171,7 +195,7 @@ class KilnSMC:
 
     def check(self, x1: float, x2: float) -> None:
         """Raise :class:`InfeasibleDesign` if eq. 25 fails at ΔT = (x1, x2)."""
-        d = majorant_2x2(bounds(self._k, self.unc, x1, x2))
+        d = self._majorant(bounds(self._k, self.unc, x1, x2))
         failing = feasible_2x2(*d)
         if failing is not None:
             raise InfeasibleDesign(failing[0], failing[1], (x1, x2),
@@ -181,7 +205,7 @@ class KilnSMC:
              r2_dot: float = 0.0) -> ControlOutput:
         """u = B̂⁻¹(ẋ_d - f̂ - Γk) at the measured state, references and their rates."""
         bd = bounds(self._k, self.unc, x1, x2)
-        d11, d12, d21, d22 = majorant_2x2(bd)
+        d11, d12, d21, d22 = self._majorant(bd)
         g1, g2 = abs(r1_dot - bd.f1), abs(r2_dot - bd.f2)
         h1 = self.eta[0] + bd.F1 + d11 * g1 + d12 * g2
         h2 = self.eta[1] + bd.F2 + d21 * g1 + d22 * g2

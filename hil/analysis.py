@@ -3,11 +3,12 @@ and the stability of the sampled boundary-layer loop.  Pure apart from its input
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.kiln import bounds, feasible_2x2, lambda_max_2x2, majorant_2x2
+from controller.kiln import bounds, feasible_2x2, lambda_max_2x2
 from controller.sampled import critical_phi, sampled_stability
 from hil import build
 from hil.config import Scenario
@@ -53,7 +54,7 @@ def point(sc: Scenario, x1: float, x2: float) -> dict:
     """Every design quantity at ΔT = (x1, x2) with the references equal to the state."""
     smc = build.design(sc)
     bd = bounds(smc.coeffs, smc.unc, x1, x2)
-    d = majorant_2x2(bd)
+    d = smc.majorant(bd)
     out = smc.step(x1, x2, x1, x2)
     failing = feasible_2x2(*d)
     return {
@@ -139,3 +140,88 @@ def analyze(sc: Scenario) -> Analysis:
         crit["sigma"] = sig_hi
     return Analysis(initial=pts[0], worst=worst, points=pts, sampled=sampled,
                     critical_phi=crit, warnings=warnings)
+
+
+# ----------------------------------------------------------------------------- maps
+
+@dataclass
+class ConeAt:
+    """The cone of admissible (k1, k2) at one state (refs = state): eq. 36 lines, vertex k0."""
+
+    x: tuple[float, float]
+    bound: str
+    a: float
+    b: float
+    A: float  # inf when D21 = 0
+    B: float
+    k10: float
+    k20: float
+    d21: float
+
+
+@dataclass
+class FeasibilityMaps:
+    """What ``hil analyze --map`` draws (pure data; :func:`hil.plots.plot_feasibility_map`)."""
+
+    dT1: np.ndarray
+    dT2: np.ndarray
+    lambda_max: np.ndarray  # (len(dT2), len(dT1))
+    d11: np.ndarray
+    d22: np.ndarray
+    d21: np.ndarray
+    cmin: np.ndarray
+    cmax: np.ndarray
+    plane_lambda_max: np.ndarray  # (len(cmax), len(cmin)), NaN where cmax <= cmin
+    design: tuple[float, float]
+    bound: str
+    cones: list[ConeAt]  # the scenario's bound
+    cones_other: list[ConeAt]  # the other bound, same states, for comparison
+
+
+def _cone(smc, x1: float, x2: float) -> ConeAt:
+    from controller.cone import cone_lines
+
+    out = smc.step(x1, x2, x1, x2)
+    ln = cone_lines(out.d11, out.d12, out.d21, out.d22, out.h1, out.h2)
+    return ConeAt(x=(x1, x2), bound=smc.bound, a=ln.a, b=ln.b, A=ln.A, B=ln.B, k10=out.k10,
+                  k20=out.k20, d21=out.d21)
+
+
+def feasibility_maps(sc: Scenario, *, points: int = 41) -> FeasibilityMaps:
+    """λmax(D), D11, D22, D21 over the envelope; λmax over the (cmin, cmax) plane at the
+    initial state; the cone at the operating points (eqs. 25, 29, 36, 72)."""
+    from dataclasses import replace
+
+    from controller.kiln import Uncertainty
+
+    smc = build.design(sc)
+    g1, g2 = envelope_grid(sc)
+    g1 = np.linspace(g1[0], g1[-1], points)
+    g2 = np.linspace(g2[0], g2[-1], points)
+    shape = (g2.size, g1.size)
+    lam, d11, d22, d21 = (np.full(shape, np.nan) for _ in range(4))
+    for j, x2 in enumerate(g2):
+        for i, x1 in enumerate(g1):
+            d = smc.majorant(bounds(smc.coeffs, smc.unc, float(x1), float(x2)))
+            d11[j, i], d21[j, i], d22[j, i] = d[0], d[2], d[3]
+            lam[j, i] = lambda_max_2x2(*d)
+    x0 = (sc.initial.dT1, sc.initial.dT2)
+    cmin = np.linspace(0.25 * sc.design.cmin, 1.5 * sc.design.cmin, 2 * points)
+    cmax = np.linspace(0.25 * sc.design.cmax, 4.0 * sc.design.cmax, 2 * points)
+    plane = np.full((cmax.size, cmin.size), np.nan)
+    for j, hi in enumerate(cmax):
+        for i, lo in enumerate(cmin):
+            if hi > lo:
+                bd = bounds(smc.coeffs, Uncertainty(float(lo), float(hi)), *x0)
+                plane[j, i] = lambda_max_2x2(*smc.majorant(bd))
+    other = replace(smc, bound="structured" if smc.bound == "eq29" else "eq29")
+    cones, cones_other = [], []
+    for x in operating_points(sc):
+        for lst, s in ((cones, smc), (cones_other, other)):
+            # at the eq. 72 boundary itself the vertex does not exist
+            with contextlib.suppress(ValueError, ArithmeticError):
+                lst.append(_cone(s, *x))
+    return FeasibilityMaps(dT1=g1, dT2=g2, lambda_max=lam, d11=d11, d22=d22, d21=d21,
+                           cmin=cmin, cmax=cmax, plane_lambda_max=plane,
+                           design=(sc.design.cmin, sc.design.cmax), bound=smc.bound,
+                           cones=cones, cones_other=cones_other)

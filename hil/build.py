@@ -54,7 +54,7 @@ def sigma_max(sc: Scenario) -> float:
 def design(sc: Scenario, *, sigma_override: float | None = None) -> KilnSMC:
     d = sc.design
     return KilnSMC(kiln=kiln_params(sc), unc=Uncertainty(d.cmin, d.cmax), eta=d.eta, phi=d.phi,
-                   tuning=tuning(sc), sigma_override=sigma_override)
+                   tuning=tuning(sc), sigma_override=sigma_override, bound=d.bound)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from hil import build
 from hil.config import Scenario
 from hil.errors import InfeasibleDesign
 from hil.metrics import DIVERGENCE_LIMIT_K, compute_metrics, divergence
+from plant_emulator.model import Plant
 
 TRACES = ("t", "x1", "x2", "w1", "w2", "u1", "u2", "r1", "r2", "s1", "s2", "k1", "k2",
           "k10", "k20", "k1_min", "k1_max", "sigma", "eps", "lambda_max")
@@ -49,12 +50,16 @@ def check_design(sc: Scenario) -> None:
 
 
 def simulate(sc: Scenario, *, force: bool = False, sigma_override: float | None = None,
-             max_step: float = 0.01) -> SimResult:
-    """Run the scenario's closed loop; raises InfeasibleDesign unless ``force``."""
+             max_step: float = 0.01, true_plant: Plant | None = None) -> SimResult:
+    """Run the scenario's closed loop; raises InfeasibleDesign unless ``force``.
+
+    ``true_plant`` replaces the scenario's true plant (the design stays the
+    scenario's): ``hil sweep`` checks its variants against this.
+    """
     if not force:
         check_design(sc)
     smc = build.design(sc, sigma_override=sigma_override)
-    plant = build.true_plant(sc, max_step=max_step)
+    plant = true_plant if true_plant is not None else build.true_plant(sc, max_step=max_step)
     refs = build.References.of(sc)
     T = 1.0 / sc.design.rate_hz
     n = round(sc.duration_s * sc.design.rate_hz)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -12,6 +13,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description=__doc__)
     p.add_argument("--scenario", required=True, metavar="NAME_OR_PATH")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--map", action="store_true",
+                   help="also draw the feasibility maps and the cone (one PNG, see --out)")
+    p.add_argument("--out", type=Path, default=Path("analyze-map.png"), metavar="FILE.png",
+                   help="where --map writes (default analyze-map.png)")
     p.set_defaults(func=run)
 
 
@@ -21,8 +26,22 @@ def run(args: argparse.Namespace) -> int:
 
     sc = load_scenario(args.scenario)
     res = analyze(sc)
+    written = None
+    if args.map:
+        from hil.analysis import feasibility_maps
+        from hil.errors import ConfigError
+        from hil.plots import plot_feasibility_map
+
+        try:
+            written = plot_feasibility_map(feasibility_maps(sc), args.out,
+                                           title=f"{sc.name}: feasibility (eq. 25) and cone")
+        except OSError as exc:
+            raise ConfigError(f"--out: cannot write {args.out}: {exc.strerror}") from None
     if args.json:
-        print(json.dumps(res.as_dict(), indent=2, allow_nan=True))
+        out = res.as_dict()
+        if written is not None:
+            out["map"] = str(written)
+        print(json.dumps(out, indent=2, allow_nan=True))
     else:
         i, w = res.initial, res.worst
         print(f"scenario {sc.name}: c in [{sc.design.cmin:g}, {sc.design.cmax:g}], "
@@ -41,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"smallest stable phi on the rig at sigma = {c['sigma']:g}: "
                   f"phi1 > {c['phi1_min_rig_K']:.4g} K, phi2 > {c['phi2_min_rig_K']:.4g} K")
         print("feasible" if res.feasible else "NOT feasible")
+        if written is not None:
+            print(f"wrote {written}")
     for w in res.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if not res.feasible:
