@@ -31,6 +31,8 @@ from hil.bus import LatestFrames, Received, drain
 from hil.codec import Codec
 from hil.config import Rig, Scenario
 from hil.daemon import StopFlag, write_atomic, write_json
+from hil.faults import BUS_KINDS, BusFaults, FaultSchedule
+from hil.inject import FaultyBus
 from hil.loop import FixedRateLoop, RollingStats, Tick, apply_realtime
 
 log = logging.getLogger("controller")
@@ -119,6 +121,34 @@ class Controller:
         self.takeovers = 0
         self.plant_watchdog = rig.emulator.watchdog_timeout_s
         self._left_running: float | None = None  # monotonic s when RUNNING was left
+        self._tx: can.BusABC | FaultyBus = bus
+        self.faults = FaultSchedule(f for f in scenario.faults
+                                    if f.kind in BUS_KINDS and f.target == "controller")
+        if self.faults:
+            self._init_faults(rig.emulator.seed)
+
+    # ------------------------------------------------------------------ fault injection
+    def _init_faults(self, seed: int) -> None:
+        """Hooks of :mod:`hil.faults`: bus faults on what this controller sends (only with
+        faults configured: without, the controller sends on the bus directly)."""
+        from hil.inject import FaultEvents
+
+        self._tx = FaultyBus(self.bus, BusFaults(self.faults.faults, target="controller",
+                                                 seed=seed),
+                             {f.frame_id: f.name for f in self.codec.frames})
+
+        def publish(stream: str, t: float, **fields: object) -> None:
+            if self.tel is not None:
+                self.tel.publish(stream, t, **fields)
+
+        self.fault_events = FaultEvents(self.faults, publish, who="controller")
+        log.info("faults to inject: %s", ", ".join(f.label() for f in self.faults.faults))
+
+    def _fault_tick(self, t: float) -> None:
+        tf = None if self.t0 is None else t - self.t0
+        self.fault_events.update(tf, t)
+        assert isinstance(self._tx, FaultyBus)
+        self._tx.set_time(tf)
 
     # ------------------------------------------------------------------ time
     def rx_mono(self, rec: Received) -> float:
@@ -155,7 +185,7 @@ class Controller:
 
     def _send(self, msg: can.Message) -> None:
         try:
-            self.bus.send(msg, timeout=0.0)
+            self._tx.send(msg, timeout=0.0)
             self.tx_frames += 1
         except can.CanError as exc:
             self.tx_errors += 1
@@ -273,6 +303,8 @@ class Controller:
             u1, u2 = self._bumpless(u1, u2)
         self._u = (u1, u2)
         self._out = out
+        if self.faults:
+            self._fault_tick(t)
         self._send(self.enc["HeatCmd"].encode(CtrlState=int(self.state), Tf1_cmd=u1, Tf2_cmd=u2))
         if fresh and self.state is CtrlState.RUNNING and temps is not None:
             self.latency.add(time.monotonic() - self.rx_mono(temps))
@@ -393,6 +425,10 @@ class Controller:
             "rx_ok": self.listener.accepted, "rx_rejected": self.listener.rejected,
             "rejects": self.listener.rejects(), "last_reject": self.listener.last_reject,
         }
+        if self.faults:
+            assert isinstance(self._tx, FaultyBus)
+            summary["faults"] = {"injected": self.fault_events.log,
+                                 "bus": self._tx.faults.counters()}
         tm = self.timing()
         log.info("controller stopped: %d cycles, %d overruns; lateness p50/p99/max = "
                  "%.0f/%.0f/%.0f us, compute %.0f/%.0f/%.0f us, sensor-to-command "

@@ -24,6 +24,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from hil import CONFIG_DIR, PROJECT_ROOT, SCENARIO_DIR
 from hil.errors import ConfigError
+from hil.faults import KINDS as FAULT_KINDS
+from hil.faults import FaultSpec
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -108,6 +110,9 @@ class DesignSection(_Strict):
     tuning: Literal["conventional", "cone"] = "conventional"
     cone: ConeSection = ConeSection()
     command_limit_W: Pos = 4.0e6  # what the controller may send (the DBC's range)
+    # The majorant D: "eq29" is the paper's D = E·|B̂⁻¹|; "structured" is the exact
+    # diagonal D = rel·I, valid when c is the only uncertainty (beyond the paper).
+    bound: Literal["eq29", "structured"] = "eq29"
 
     @model_validator(mode="after")
     def _range(self) -> DesignSection:
@@ -149,6 +154,7 @@ class Scenario(_Strict):
     design: DesignSection
     envelope: Envelope | None = None
     delay_samples: Annotated[int, Field(ge=0, le=100)] = 0  # offline model of bus delay
+    faults: list[FaultSpec] = []  # injected on the rig (hil.faults); ignored offline
 
 
 # ----------------------------------------------------------------------------- rig
@@ -195,7 +201,7 @@ class RealtimeSection(_Strict):
 
 
 class ControllerSection(_Strict):
-    stale_timeout_s: Pos = 0.25  # sim s: temperatures older than this -> SAFE, zero heat
+    stale_timeout_s: Pos = 0.5  # sim s: temperatures older than this -> SAFE, zero heat
     status_period_s: Pos = 0.1  # sim s: CtrlStatus/CtrlGains/CtrlSliding
     phase_margin_s: Annotated[float, Field(ge=0, le=0.1)] = 0.0003  # wall s after PlantTemps
     takeover_slew_W_per_s: NonNeg = 50_000.0  # bumpless takeover rate; 0 = off
@@ -234,7 +240,12 @@ def _read_toml(path: Path) -> dict:
 def _format(path: Path, exc: ValidationError) -> str:
     problems = []
     for err in exc.errors():
-        key = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        loc = list(err["loc"])
+        if len(loc) > 2 and loc[0] == "faults" and loc[2] in FAULT_KINDS:
+            del loc[2]  # the union's tag: faults.0.offset_K, not faults.0.sensor_offset...
+        if err["type"] in ("union_tag_invalid", "union_tag_not_found"):
+            loc.append("kind")
+        key = ".".join(str(p) for p in loc) or "(top level)"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key (a typo?)"

@@ -19,7 +19,9 @@ How one run works:
   so files a test writes there (``tmp_path``) are visible on both sides.  The
   flip side: paths under ``/run`` or ``/dev/shm`` are the guest's own.
 * The guest has loopback (IPv4 only) and the vcan channels asked for; no other
-  network.
+  network.  ``veth`` is loaded too, so a payload (root in the guest) can make
+  network namespaces joined by veth pairs (``ip netns add``; see
+  tests/test_multihost_vcan.py); they exist only inside the guest.
 * The payload's exit status, not the guest's, is returned.  SIGINT/SIGTERM to the
   host process are forwarded to the payload; if it does not exit within a grace
   period, or on a second signal, the guest is killed.  No UML process outlives
@@ -61,8 +63,11 @@ REQUIRED_MODULES = (
     "drivers/net/can/dev/can-dev.ko",
     "drivers/net/can/vcan.ko",
 )
-#: Loaded when present: python-can's ``send_periodic`` on socketcan uses BCM.
-OPTIONAL_MODULES = ("net/can/can-bcm.ko",)
+#: Loaded when present: python-can's ``send_periodic`` on socketcan uses BCM; veth
+#: pairs network namespaces for the multi-host test (the guest has ``CONFIG_NET_NS=y``;
+#: its modules are not under /lib/modules, so ``ip link add ... type veth`` cannot
+#: have the kernel load it on demand).
+OPTIONAL_MODULES = ("net/can/can-bcm.ko", "drivers/net/veth.ko")
 
 #: Directories the guest mounts its own filesystems on (hidden host paths).
 GUEST_PRIVATE_DIRS = (Path("/run"), Path("/dev"), Path("/proc"), Path("/sys"))

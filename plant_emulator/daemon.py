@@ -10,6 +10,7 @@ listener that E2E-checks them; invalid frames are counted by kind, never applied
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import random
@@ -24,6 +25,16 @@ from hil.codec import Codec
 from hil.config import Rig, Scenario
 from hil.daemon import SimClock, StopFlag, write_atomic, write_json
 from hil.errors import FrameError
+from hil.faults import (
+    BUS_KINDS,
+    SUPERVISOR_KINDS,
+    BusFaults,
+    FaultSchedule,
+    SensorFaults,
+    actuate,
+    plant_parameters,
+)
+from hil.inject import FaultyBus
 from hil.loop import FixedRateLoop, Tick, apply_realtime
 from plant_emulator.model import Plant, PlantState, steady_state_input
 from plant_emulator.supervisor import Command, PlantMode, PlantSupervisor
@@ -97,11 +108,56 @@ class Emulator:
         self.control_start: float | None = None  # sim time of the first running command
         self.trace: dict[str, list[float]] | None = (
             {k: [] for k in TRACE_KEYS} if trace else None)
+        self._tx: can.BusABC | FaultyBus = bus
+        self._heat = self._applied  # what the heat sources take in (= _applied unless faults)
+        self.faults = FaultSchedule(f for f in scenario.faults if f.kind not in SUPERVISOR_KINDS
+                                    and (f.kind not in BUS_KINDS or f.target == "plant"))
+        if self.faults:
+            self._init_faults(em.seed)
+
+    # ------------------------------------------------------------------ fault injection
+    def _init_faults(self, seed: int) -> None:
+        """Hooks of :mod:`hil.faults` (only with faults: without, nothing of this runs)."""
+        from hil.inject import FaultEvents
+
+        self.sensor_faults = SensorFaults(self.faults.faults, seed=seed)
+        bus_faults = BusFaults(self.faults.faults, target="plant", seed=seed)
+        if bus_faults:
+            self._tx = FaultyBus(self.bus, bus_faults,
+                                 {f.frame_id: f.name for f in self.codec.frames})
+        self.fault_events = FaultEvents(self.faults, self._publish, who="emulator")
+        self._base = (self.plant.kiln, self.plant.c)
+        self._params = (self.plant.c, self.plant.kiln.S12)
+        log.info("faults to inject: %s", ", ".join(f.label() for f in self.faults.faults))
+
+    def _fault_tick(self, t: float) -> float | None:
+        """Per tick with faults: events, the plant's parameters, the bus; the fault time."""
+        tf = None if self.control_start is None else t - self.control_start
+        self.fault_events.update(tf, t)
+        kiln, c = self._base
+        params = plant_parameters(self.faults.faults, tf, c=c, S12=kiln.S12)
+        if params != self._params:
+            self._params = params
+            self.plant.set_params(kiln=dataclasses.replace(kiln, S12=params[1]), c=params[0])
+            log.warning("t=%.3f s: true plant now c = %.1f J/(kg K), S12 = %.2f m2", t,
+                        *params)
+        if isinstance(self._tx, FaultyBus):
+            self._tx.set_time(tf)
+        return tf
+
+    def _fault_heat(self, tf: float | None, u: tuple[float, float]) -> tuple[float, float]:
+        h, failed = actuate(self.faults.faults, tf, u)
+        st = self.plant.state
+        if failed[0]:
+            st.w1 = 0.0
+        if failed[1]:
+            st.w2 = 0.0
+        return h
 
     # ------------------------------------------------------------------ I/O helpers
     def _send(self, msg: can.Message) -> None:
         try:
-            self.bus.send(msg, timeout=0.0)
+            self._tx.send(msg, timeout=0.0)
             self.tx_frames += 1
         except can.CanError as exc:
             self.tx_errors += 1
@@ -164,8 +220,11 @@ class Emulator:
         if mode != self._last_mode:
             self._publish("events", t, event=f"plant mode {self._last_mode.name} -> {mode.name}")
             self._last_mode = mode
+        tf = self._fault_tick(t) if self.faults else None
         # Sample and broadcast x(t), then integrate [t, t + dt) with u held.
         m1, m2 = self.sensor.read(st.x1, 0), self.sensor.read(st.x2, 1)
+        if self.faults:
+            m1, m2 = self.sensor_faults.apply(tf, 0, m1), self.sensor_faults.apply(tf, 1, m2)
         status = SENSOR_OK
         if not (T_MIN <= m1 <= T_MAX and T_MIN <= m2 <= T_MAX) or not (
                 math.isfinite(m1) and math.isfinite(m2)):
@@ -201,7 +260,8 @@ class Emulator:
             write_atomic(self.ready_file, f"{time.time()}\n")
             log.info("emulator ready: broadcasting on %s", self.bus.channel_info)
         self._last_index = idx + 1
-        self.plant.step(self.step_s, u[0], u[1], t=t)
+        h = self._heat = self._fault_heat(tf, u) if self.faults else u
+        self.plant.step(self.step_s, h[0], h[1], t=t)
 
     def _catch_up(self, idx: int) -> PlantState:
         """After skipped ticks (an overrun), integrate the missed interval with the heat
@@ -210,7 +270,7 @@ class Emulator:
         acts from then on, not retroactively over the missed interval."""
         missed = idx - self._last_index
         if missed > 0:
-            self.plant.step(missed * self.step_s, *self._applied,
+            self.plant.step(missed * self.step_s, *self._heat,
                             t=self._last_index * self.step_s)
             self._last_index = idx
         return self.plant.state
@@ -256,6 +316,10 @@ class Emulator:
             **self.counters(),
             "last_reject": self.listener.last_reject,
         }
+        if self.faults:
+            summary["faults"] = {"injected": self.fault_events.log,
+                                 "bus": self._tx.faults.counters()
+                                 if isinstance(self._tx, FaultyBus) else {}}
         log.info("emulator stopped at t=%.2f s (mode %s): %s", summary["sim_time_s"],
                  summary["mode"], ", ".join(f"{k}={v}" for k, v in self.counters().items()))
         return summary

@@ -182,6 +182,15 @@ class Plant:
     def coeffs(self) -> Coeffs:
         return self._k
 
+    def set_params(self, *, kiln: KilnParams | None = None, c: float | None = None) -> None:
+        """Change the true plant at run time (fault injection: a step in c, a door
+        opened): KilnParams and Coeffs are frozen, so the Coeffs are rebuilt."""
+        if kiln is not None:
+            self.kiln = kiln
+            self._k = Coeffs.of(kiln)
+        if c is not None:
+            self.c = c
+
     def _delayed(self, t: float, u1: float, u2: float) -> tuple[float, float]:
         """The command that reaches the actuators at time t (after the transport delay)."""
         if self.act.delay <= 0.0:

@@ -2,7 +2,7 @@
 
 ``start("emulator", tmp_path, "--speed", "4", ...)`` runs
 ``python -m hil.cli --log-level INFO emulator --interface socketcan --channel vcan0
---no-telemetry --ready-file ... --summary ... [--trace ...] ARGS`` with every file in a
+--ready-file ... --summary ... --no-telemetry [--trace ...] ARGS`` with every file in a
 private folder under ``tmp_path``, stdout and stderr to one log file there.
 :meth:`Daemon.wait_ready` waits for the ready file (and fails with the log tail if
 the process dies first or the timeout passes); :meth:`Daemon.stop` sends SIGTERM,
@@ -142,15 +142,23 @@ class Daemon:
 
 
 def start(role: str, tmp_path: Path, *args: str, channel: str = "vcan0", trace: bool = False,
-          name: str | None = None) -> Daemon:
-    """Start ``hil emulator`` or ``hil controller`` (not waiting for it to be ready)."""
+          name: str | None = None, telemetry: bool = False,
+          netns: str | None = None) -> Daemon:
+    """Start ``hil emulator`` or ``hil controller`` (not waiting for it to be ready).
+
+    ``telemetry``: publish over Zenoh (default ``--no-telemetry``); ``netns``: run in
+    that network namespace (``ip netns exec NAME ...``, which execs: same pid).
+    """
     if role not in ("emulator", "controller"):
         raise ValueError(f"role must be emulator or controller, not {role!r}")
     workdir = tmp_path / f"{name or role}-{next(_serial)}"
     workdir.mkdir(parents=True)
-    argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", role,
-            "--interface", "socketcan", "--channel", channel, "--no-telemetry",
-            "--ready-file", str(workdir / "ready"), "--summary", str(workdir / "summary.json")]
+    argv = [] if netns is None else ["ip", "netns", "exec", netns]
+    argv += [sys.executable, "-m", "hil.cli", "--log-level", "INFO", role,
+             "--interface", "socketcan", "--channel", channel,
+             "--ready-file", str(workdir / "ready"), "--summary", str(workdir / "summary.json")]
+    if not telemetry:
+        argv.append("--no-telemetry")
     if trace:
         if role != "emulator":
             raise ValueError("only the emulator writes a trace")

@@ -17,6 +17,7 @@ import sys
 SUBCOMMANDS: dict[str, str] = {
     "analyze": "analyze",
     "simulate": "simulate",
+    "sweep": "sweep",
     "emulator": "emulator",
     "controller": "controller",
     "sandbox": "sandbox",
@@ -25,6 +26,8 @@ SUBCOMMANDS: dict[str, str] = {
     "tap": "tap",
     "review": "review",
     "up": "up",
+    "babble": "babble",
+    "campaign": "campaign",
 }
 
 

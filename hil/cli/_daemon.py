@@ -32,6 +32,13 @@ def add_common(p: argparse.ArgumentParser, *, default_scenario: str = "paper-set
                    help="write this file once running (for supervisors)")
     p.add_argument("--summary", type=Path, metavar="FILE.json",
                    help="write counters and timing statistics here at exit")
+    p.add_argument("--standby", action="store_true",
+                   help="load everything and open the bus, then wait for SIGUSR1 before "
+                   "opening the telemetry and starting (hil up's restart faults: a warm "
+                   "replacement)")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:START:DUR[:k=v,...]",
+                   help="inject a fault (repeatable; added to the scenario's [[faults]]; "
+                   "each daemon applies its own kinds, see hil.faults)")
 
 
 @dataclass
@@ -48,15 +55,49 @@ def load(args: argparse.Namespace) -> Setup:
     rig = load_rig(args.config)
     if args.rig_name:
         rig = rig.model_copy(update={"rig": rig.rig.model_copy(update={"name": args.rig_name})})
-    return Setup(rig=rig, scenario=load_scenario(args.scenario))
+    sc = load_scenario(args.scenario)
+    if getattr(args, "fault", None):
+        from hil.faults import parse_faults
+
+        sc = sc.model_copy(update={"faults": [*sc.faults, *parse_faults(args.fault)]})
+    return Setup(rig=rig, scenario=sc)
+
+
+def standby_file(ready_file: Path) -> Path:
+    return ready_file.with_name(ready_file.name + ".standby")
+
+
+def standby(args: argparse.Namespace, stop) -> bool:
+    """With ``--standby``: say so (``<ready-file>.standby``) and wait for SIGUSR1; False
+    when stopped meanwhile.  Without it: True at once."""
+    if not getattr(args, "standby", False):
+        return True
+    import signal
+    import threading
+
+    from hil.daemon import write_atomic
+
+    go = threading.Event()
+    signal.signal(signal.SIGUSR1, lambda _s, _f: go.set())
+    if args.ready_file is not None:
+        write_atomic(standby_file(args.ready_file), "standby\n")
+    log.info("standing by: SIGUSR1 starts")
+    while not go.wait(0.05):
+        if stop():
+            return False
+    log.info("SIGUSR1: starting")
+    return True
 
 
 @contextlib.contextmanager
 def opened(args: argparse.Namespace, setup: Setup, *, role: str,
-           receive: tuple[str, ...] | None = None) -> Iterator[tuple]:
+           receive: tuple[str, ...] | None = None, standby_stop=None) -> Iterator[tuple]:
     """Open bus, codec and telemetry (in that order); close them in reverse.
 
     ``receive``: frames to let through the bus's (kernel) filters; None = every frame.
+    ``standby_stop``: with ``--standby``, stand by between opening the bus and the
+    telemetry (whose fixed Zenoh port the process being replaced still holds); yields
+    None if stopped meanwhile.
     """
     from hil.bus import open_bus
 
@@ -70,6 +111,9 @@ def opened(args: argparse.Namespace, setup: Setup, *, role: str,
                    bitrate=b.bitrate, receive_own_messages=b.receive_own_messages, extra=extra)
     tel = None
     try:
+        if standby_stop is not None and not standby(args, standby_stop):
+            yield None
+            return
         if setup.rig.telemetry.enabled and not args.no_telemetry:
             tel = open_telemetry(setup.rig, role=role)
         yield bus, codec, tel

@@ -37,7 +37,11 @@ def run(args: argparse.Namespace) -> int:
         if not args.force:
             raise InfeasibleDesign(*_failing(res))
         log.warning("running an INFEASIBLE design because of --force: %s", res.failing())
-    with _daemon.opened(args, setup, role="controller", receive=RECEIVES) as (bus, codec, tel):
+    with _daemon.opened(args, setup, role="controller", receive=RECEIVES,
+                        standby_stop=stop) as opened:
+        if opened is None:  # stopped on standby
+            return stop.exit_code
+        bus, codec, tel = opened
         return main_controller(scenario=setup.scenario, rig=setup.rig, bus=bus, codec=codec,
                                telemetry=tel, speed=args.speed, forced=args.force,
                                duration=args.duration, ready_file=args.ready_file,

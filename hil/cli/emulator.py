@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 from hil.cli import _daemon
+
+log = logging.getLogger("plant_emulator")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +25,16 @@ def run(args: argparse.Namespace) -> int:
 
     stop = StopFlag().install()
     setup = _daemon.load(args)
-    with _daemon.opened(args, setup, role="plant") as (bus, codec, tel):
+    with _daemon.opened(args, setup, role="plant", standby_stop=stop) as opened:
+        if opened is None:  # stopped on standby
+            return stop.exit_code
+        bus, codec, tel = opened
+        if args.standby:  # frames queued on standby are old: not commands to apply now
+            n = 0
+            while bus.recv(timeout=0.0) is not None:
+                n += 1
+            if n:
+                log.info("discarded %d frames received on standby", n)
         return main_emulator(scenario=setup.scenario, rig=setup.rig, bus=bus, codec=codec,
                              telemetry=tel, speed=args.speed, duration=args.duration,
                              ready_file=args.ready_file, summary_file=args.summary,

@@ -59,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
         args.log.parent.mkdir(parents=True, exist_ok=True)
         writer = can.Logger(str(args.log))
         listeners.append(writer)
-    notifier = can.Notifier(bus, listeners, timeout=0.05)
+    fanout = _Fanout(listeners)
+    notifier = can.Notifier(bus, [fanout], timeout=0.05)
     if args.ready_file:
         write_atomic(args.ready_file, f"{time.time()}\n")
     log.info("tap ready on %s%s", bus.channel_info, f", logging to {args.log}" if args.log else "")
@@ -70,6 +71,9 @@ def run(args: argparse.Namespace) -> int:
                 break
     finally:
         notifier.stop()
+        # Frames the kernel had already queued when the stop came were on the wire too
+        # (on a busy CPU the tap lags its socket by a second or more): log them as well.
+        _drain(bus, fanout, max_s=2.0)
         if writer is not None:
             writer.stop()
         if tel is not None:
@@ -79,3 +83,38 @@ def run(args: argparse.Namespace) -> int:
     write_json(args.summary, summary)
     log.info("tap stopped: %d frames, verdicts %s", summary["frames"], summary["verdicts"])
     return stop.exit_code
+
+
+class _Fanout:
+    """One listener for the Notifier passing each frame to the tap's listeners; its
+    ``stop`` is a no-op, so the Notifier's stop leaves the log open for the drain."""
+
+    def __init__(self, listeners: list) -> None:
+        self.listeners = listeners
+
+    def on_message_received(self, msg: object) -> None:
+        for listener in self.listeners:
+            listener.on_message_received(msg)
+
+    __call__ = on_message_received  # what the Notifier calls
+
+    def stop(self) -> None:
+        pass
+
+
+def _drain(bus: object, listener: _Fanout, *, max_s: float) -> int:
+    """Hand what the socket still holds to ``listener`` (at most ``max_s`` wall seconds:
+    the bus may still be busy); returns the number of frames."""
+    import time
+
+    n = 0
+    end = time.monotonic() + max_s
+    while time.monotonic() < end:
+        msg = bus.recv(timeout=0.0)  # type: ignore[attr-defined]
+        if msg is None:
+            break
+        listener.on_message_received(msg)
+        n += 1
+    if n:
+        log.info("tap: %d frames still queued at the stop, logged", n)
+    return n

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from hil import PROJECT_ROOT
+from hil.supervisor import Child
 
 log = logging.getLogger("hil.up")
 
@@ -51,6 +52,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", type=Path, metavar="DIR",
                    help="where logs and summaries go (default out/runs/<time>-<scenario>)")
     p.add_argument("--json", action="store_true", help="print the final report as JSON")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:START:DUR[:k=v,...]",
+                   help="inject a fault (repeatable), in simulated s from the plant's "
+                   "ControlStart; added to the scenario's [[faults]].  kill_controller / "
+                   "kill_emulator (SIGKILL at START, restarted at START+DUR) and babble "
+                   "(a `hil babble` process) are done here, the rest by the daemons")
     p.set_defaults(func=run)
 
 
@@ -59,10 +65,20 @@ def _validate(args: argparse.Namespace):
     from hil.analysis import analyze
     from hil.config import load_codec, load_rig, load_scenario, zenoh_config_path
     from hil.errors import ConfigError, InfeasibleDesign
+    from hil.faults import parse_faults
 
     rig = load_rig(args.config)
     sc = load_scenario(args.scenario)
-    load_codec(rig, args.config)  # the DBC exists, parses, has every frame/signal used
+    codec = load_codec(rig, args.config)  # the DBC exists, parses, has every frame/signal used
+    cli_faults = parse_faults(args.fault)
+    for f in [*sc.faults, *cli_faults]:
+        if f.kind == "babble" and isinstance(f.frame, str):
+            try:
+                codec.frame_id(f.frame)
+            except KeyError:
+                raise ConfigError(f"fault {f.label()!r}: key 'frame': no frame {f.frame!r} "
+                                  "in the DBC") from None
+    args.faults = [*sc.faults, *cli_faults]
     zc = zenoh_config_path(rig)
     if rig.telemetry.enabled and not zc.exists():
         raise ConfigError(f"{args.config or 'config/rig.toml'}: key 'telemetry.zenoh_config': "
@@ -150,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.config import zenoh_config_path
     from hil.daemon import StopFlag
     from hil.errors import HilError
-    from hil.supervisor import Child, ChildFailed, Supervisor, describe_exit
+    from hil.supervisor import ChildFailed, Supervisor, describe_exit
 
     t_start = time.time()
     rig, sc = _validate(args)
@@ -170,12 +186,15 @@ def run(args: argparse.Namespace) -> int:
         logging.root.level) if logging.root.level else "INFO"]
     common = ["--scenario", str(_scenario_path(args.scenario)), "--speed", str(args.speed),
               "--channel", channel]
+    for text in args.fault:
+        common += ["--fault", text]
     if args.config:
         common += ["--config", str(args.config)]
     sup = Supervisor(run_dir, stop=stop)
     failure: str | None = None
     rec = args.record.resolve() if args.record else None
     ready_timeout = 60.0
+    injectors: list[Injector] = []
     try:
         if rec is not None:
             rec.parent.mkdir(parents=True, exist_ok=True)
@@ -206,9 +225,26 @@ def run(args: argparse.Namespace) -> int:
         print(f"rig up: {sc.name} at {args.speed:g}x on {channel} ({mode}); logs in {run_dir}",
               file=sys.stderr)
         prog = Progress(duration, args.speed)
-        dead = sup.watch(tick=prog)
+        from hil.faults import SUPERVISOR_KINDS
+
+        own = [f for f in args.faults if f.kind in SUPERVISOR_KINDS]
+        if own:
+            injector = Injector(own, sup, rig=rig, args=args, channel=channel, py=py,
+                                run_dir=run_dir, children={"emulator": em, "controller": ct},
+                                ready_timeout=ready_timeout)
+            injectors.append(injector)
+            injector.prepare()
+
+            def tick() -> None:
+                prog()
+                injector.tick()
+        else:
+            tick = prog
+        dead = sup.watch(tick=tick)
+        while dead is not None and injectors and injectors[0].absorb(dead):
+            dead = sup.watch(tick=tick)
         prog.done()
-        if dead is not None and not (dead is ct and dead.returncode == 0):
+        if dead is not None and not (dead.name == "controller" and dead.returncode == 0):
             failure = (f"{dead.name} {describe_exit(dead.returncode or 0)} during the run; "
                        f"its log ({dead.log_file}):\n{dead.tail()}")
         elif dead is None:
@@ -218,6 +254,8 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         failure = "stopped by signal"
     finally:
+        for inj in injectors:
+            inj.close()
         codes = sup.stop_all(order=["controller", "tap", "emulator", "recorder"])
     report: dict[str, object] = {"scenario": sc.name, "speed": args.speed, "bus": mode,
                                  "channel": channel, "run_dir": str(run_dir),
@@ -226,6 +264,8 @@ def run(args: argparse.Namespace) -> int:
         f = run_dir / f"{name}.json"
         if f.exists():
             report[name] = json.loads(f.read_text())
+    if injectors:
+        report["faults"] = injectors[0].report()
     ctl = report.get("controller")
     if isinstance(ctl, dict) and ctl.get("first_control_wall"):
         report["time_to_first_control_s"] = ctl["first_control_wall"] - t_start
@@ -268,3 +308,207 @@ def _print_report(report: dict, *, as_json: bool) -> None:
     if "time_to_first_control_s" in report:
         print(f"  time from `hil up` to the first controlled cycle: "
               f"{report['time_to_first_control_s']:.2f} s; wall time {report['wall_s']:.1f} s")
+
+
+class Injector:
+    """``hil up``'s own faults: SIGKILL and restart a daemon, start and stop a babbling
+    node; timed by the plant's clock read off the bus (:class:`hil.inject.BusClock`),
+    each start and end published on ``kiln-hil/<rig>/campaign/events``.
+
+    A daemon killed on purpose is not a failure of the run (:meth:`absorb`); its log is
+    kept as ``<name>.<n>.log``.  A restarted controller resumes the scenario from the
+    plant's session.  A restarted emulator is a new plant session (initial state,
+    HOLDING, clock from 0): the running controller takes it over when its frames come,
+    keeping its scenario origin, so on the new clock the scenario runs again from its
+    start and the run ends later by the time the first emulator had run.
+    """
+
+    def __init__(self, faults: list, sup, *, rig, args: argparse.Namespace, channel: str,
+                 py: list[str], run_dir: Path, children: dict, ready_timeout: float) -> None:
+        from hil.bus import open_bus
+        from hil.cli._daemon import open_telemetry
+        from hil.config import load_codec
+        from hil.faults import FaultSchedule
+        from hil.inject import BusClock
+
+        self.sup, self.args, self.channel, self.py, self.run_dir = sup, args, channel, py, run_dir
+        self.children = dict(children)
+        self.ready_timeout = ready_timeout
+        self.schedule = FaultSchedule(faults)
+        codec = load_codec(rig, args.config)
+        ids = [codec.frame_id(n) for n in ("PlantClock", "PlantSession")]
+        self.bus = open_bus(interface=rig.bus.interface, channel=channel, bitrate=rig.bus.bitrate,
+                            extra={"can_filters": [{"can_id": i, "can_mask": 0x7FF,
+                                                    "extended": False} for i in ids]})
+        self.clock = BusClock(self.bus, codec, args.speed)
+        self.tel = (open_telemetry(rig, role="campaign", source="campaign")
+                    if rig.telemetry.enabled else None)
+        self.injected: list[dict[str, object]] = []
+        self.killed: list = []
+        self.restarts: dict[str, int] = {}
+        self.restart_wall: dict[str, float] = {}
+        self.standby: dict[str, list] = {}
+        self.babblers: dict[int, object] = {}
+        self.errors: list[str] = []
+
+    def _publish(self, stream: str, t: float, **fields: object) -> None:
+        if self.tel is not None:
+            self.tel.publish(stream, t if t == t else 0.0, **fields)
+
+    def tick(self) -> None:
+        self.clock.poll()
+        tf = self.clock.fault_time()
+        started, ended = self.schedule.transitions(tf)
+        if not (started or ended):
+            return
+        t_sim = self.clock.sim_time()
+        self._emit(started, "start", tf, t_sim)
+        for f in started:
+            self._start(f)
+        self._emit(ended, "end", tf, t_sim)
+        for f in ended:
+            self._end(f)
+
+    def _emit(self, faults: list, phase: str, tf: float | None, t_sim: float) -> None:
+        from hil.faults import event_fields
+
+        for f in faults:
+            fields = event_fields(f, phase)
+            log.warning("fault time %.3f s: hil up %s %s", tf or 0.0, fields["event"], f.label())
+            self._publish("events", t_sim, **fields)
+            self.injected.append({"t": t_sim, "t_fault": tf, "phase": phase, "kind": f.kind,
+                                    "label": f.label(), "wall": time.time()})
+
+    def _babbler(self, f, n: int):
+        from hil.supervisor import Child
+
+        argv = [*self.py, "babble", "--channel", self.channel, "--frame", str(f.frame),
+                "--data", f.data, "--rate-hz", str(f.rate_hz), "--seed", str(n), "--standby",
+                "--duration", str(f.duration_s / self.args.speed + 5.0)]
+        if self.args.config:
+            argv += ["--config", str(self.args.config)]
+        child = Child(f"babble-{n}", argv, self.run_dir)
+        child.argv = [*argv, "--ready-file", str(child.ready_file), "--summary",
+                      str(child.summary_file)]
+        return child
+
+    def prepare(self) -> None:
+        """Spawn the babblers now, on standby: warm when their fault starts."""
+        from hil.cli._daemon import standby_file
+
+        for n, f in enumerate(f for f in self.schedule.faults if f.kind == "babble"):
+            child = self._babbler(f, n)
+            standby_file(child.ready_file).unlink(missing_ok=True)
+            self.babblers[id(f)] = self.sup.spawn(child)
+        for f in self.schedule.faults:
+            if f.kind in ("kill_controller", "kill_emulator"):
+                # Warm, its bus open, its telemetry not yet (the Zenoh port of its role is
+                # the running one's): released at the restart.
+                self._spawn_standby(f.kind.removeprefix("kill_"))
+
+    def _spawn_standby(self, name: str) -> None:
+        from hil.cli._daemon import standby_file
+
+        n = self.restarts.get(name, 0) + 1
+        old = self.children[name]
+        argv = [a for a in old.argv if a != "--standby"]
+        new = _Replacement(name, [*argv, "--standby"], self.run_dir, n=n)
+        standby_file(new.ready_file).unlink(missing_ok=True)
+        self.sup.spawn(new)
+        self.standby.setdefault(name, []).append(new)
+
+    def _release(self, child) -> None:
+        """SIGUSR1 to a child on standby (once it says it is)."""
+        import signal as _signal
+
+        from hil.cli._daemon import standby_file
+        from hil.supervisor import ChildFailed
+
+        deadline = time.monotonic() + self.ready_timeout
+        while not standby_file(child.ready_file).exists():
+            if child.returncode is not None or time.monotonic() > deadline:
+                raise ChildFailed(f"{child.name} did not reach standby; its log "
+                                  f"({child.log_file}):\n{child.tail()}")
+            time.sleep(0.01)
+        assert child.proc is not None
+        child.proc.send_signal(_signal.SIGUSR1)
+
+    def _start(self, f) -> None:
+        import signal as _signal
+
+        if f.kind in ("kill_controller", "kill_emulator"):
+            name = f.kind.removeprefix("kill_")
+            child = self.children[name]
+            if child.returncode is None:
+                assert child.proc is not None
+                child.proc.send_signal(_signal.SIGKILL)
+                child.proc.wait()
+                self.killed.append(child)
+                self._forget(child)
+        elif f.kind == "babble":
+            child = self.babblers.get(id(f))
+            if child is not None:
+                self._release(child)
+
+    def _end(self, f) -> None:
+        if f.kind in ("kill_controller", "kill_emulator"):
+            name = f.kind.removeprefix("kill_")
+            child = self.standby[name].pop(0)
+            self.restarts[name] = self.restarts.get(name, 0) + 1
+            child.ready_file.unlink(missing_ok=True)  # the first one's
+            t0 = time.monotonic()
+            self._release(child)
+            self.sup.wait_ready(child, ready_timeout=self.ready_timeout)
+            self.children[name] = child
+            self.restart_wall[name] = time.monotonic() - t0
+            log.info("%s restarted (ready %.2f s after its release)", name,
+                     self.restart_wall[name])
+        elif f.kind == "babble":
+            child = self.babblers.get(id(f))
+            if child is not None:
+                self.sup.stop_one(child)
+                self._forget(child)
+
+    def _forget(self, child) -> None:
+        if child in self.sup.children:
+            self.sup.children.remove(child)
+
+    def absorb(self, dead) -> bool:
+        """True when ``dead`` ended on purpose (killed here, or a babbler done)."""
+        if dead in self.killed or dead.name.startswith("babble-"):
+            self._forget(dead)
+            return True
+        return False
+
+    def close(self) -> None:
+        for child in [*self.babblers.values(), *(c for cs in self.standby.values() for c in cs)]:
+            if child.returncode is None:
+                self.sup.stop_one(child)
+            self._forget(child)
+        self.bus.shutdown()
+        if self.tel is not None:
+            self.tel.close()
+
+    def report(self) -> dict[str, object]:
+        out: dict[str, object] = {"injected": self.injected, "restarts": self.restarts,
+                                  "restart_wall_s": self.restart_wall, "errors": self.errors}
+        bab = {}
+        for child in self.babblers.values():
+            if child.summary_file.exists():
+                bab[child.name] = json.loads(child.summary_file.read_text())
+        if bab:
+            out["babble"] = bab
+        return out
+
+
+class _Replacement(Child):
+    """A daemon's replacement for a restart fault: same name and argv (so the same ready
+    and summary files), its own log ``<name>.<n + 1>.log``."""
+
+    def __init__(self, name: str, argv: list[str], run_dir: Path, *, n: int) -> None:
+        super().__init__(name, argv, run_dir)
+        self.n = n
+
+    @property
+    def log_file(self) -> Path:
+        return self.run_dir / f"{self.name}.{self.n + 1}.log"

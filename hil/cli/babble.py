@@ -1,0 +1,89 @@
+"""``hil babble``: a babbling node, flooding one CAN ID (fault injection).
+
+Sends ``--frame`` (a DBC frame name or an 11-bit ID) back to back (or at
+``--rate-hz``) with garbage (random bytes) or valid-looking data (correct CRC
+and its own rolling counter, signals in range) until stopped or ``--duration``
+wall seconds.  ``hil up`` starts one for each ``babble`` fault and stops it at
+the fault's end.  Prints a JSON summary (frames sent, send errors) at exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+log = logging.getLogger("hil.babble")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("babble", help="flood one CAN ID (fault injection)", description=__doc__)
+    p.add_argument("--config", type=Path, metavar="RIG.toml")
+    p.add_argument("--interface")
+    p.add_argument("--channel")
+    p.add_argument("--frame", default="PlantTemps", help="DBC frame name or ID (0x100, 256)")
+    p.add_argument("--data", choices=["garbage", "valid"], default="garbage")
+    p.add_argument("--rate-hz", type=float, default=0.0, help="0: as fast as possible")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--standby", action="store_true",
+                   help="open the bus, then wait for SIGUSR1 before babbling")
+    p.add_argument("--ready-file", type=Path, metavar="PATH")
+    p.add_argument("--summary", type=Path, metavar="FILE.json")
+    p.set_defaults(func=run)
+
+
+def _frame(text: str) -> str | int:
+    try:
+        return int(text, 0)
+    except ValueError:
+        return text
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from hil.bus import open_bus
+    from hil.config import load_codec, load_rig
+    from hil.daemon import StopFlag, write_atomic, write_json
+    from hil.errors import ConfigError
+    from hil.inject import babble, babble_frames
+
+    stop = StopFlag().install()
+    rig = load_rig(args.config)
+    codec = load_codec(rig, args.config)
+    frame = _frame(args.frame)
+    try:
+        frames = babble_frames(codec, frame, args.data, seed=args.seed)
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(f"--frame {args.frame!r}: {exc}") from None
+    if not args.rate_hz >= 0:
+        raise ConfigError(f"--rate-hz {args.rate_hz}: must be >= 0")
+    bus = open_bus(interface=args.interface or rig.bus.interface,
+                   channel=args.channel or rig.bus.channel, bitrate=rig.bus.bitrate,
+                   extra={"can_filters": [{"can_id": 0x7FF, "can_mask": 0x7FF,
+                                           "extended": True}]}
+                   if (args.interface or rig.bus.interface) == "socketcan" else None)
+    from hil.cli._daemon import standby
+
+    if args.standby and not standby(args, stop):
+        bus.shutdown()
+        return stop.exit_code
+    if args.ready_file:
+        write_atomic(args.ready_file, f"{time.time()}\n")
+    log.info("babbling on %s: frame %s, %s data, %s", bus.channel_info, args.frame, args.data,
+             f"{args.rate_hz:g} Hz" if args.rate_hz else "back to back")
+    t0 = time.monotonic()
+    try:
+        sent, errors = babble(bus, frames, rate_hz=args.rate_hz, stop=stop,
+                              until=t0 + args.duration if args.duration else None)
+    finally:
+        bus.shutdown()
+    wall = time.monotonic() - t0
+    summary = {"frame": args.frame, "data": args.data, "sent": sent, "send_errors": errors,
+               "wall_s": wall, "rate_hz": sent / wall if wall > 0 else 0.0}
+    write_json(args.summary, summary)
+    print(json.dumps(summary))
+    log.info("babble stopped: %d frames in %.1f s (%d send errors)", sent, wall, errors)
+    return stop.exit_code

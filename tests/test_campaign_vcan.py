@@ -1,0 +1,72 @@
+"""``hil campaign`` end to end on vcan0, short: a baseline and two faults, a little fuzzing.
+
+The full default campaign (24 faults, 10^5 frames) is run by hand and checked in as
+docs/campaign.md; this keeps CI's share small: 30 s of control per run at --speed 2,
+one fault the controller must see (a sensor reading out of range: SAFE with
+SENSOR_INVALID) and one only the plant can (the controller killed: the plant's
+watchdog), each 5 s from t = 15 s.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import rigproc
+
+pytestmark = pytest.mark.vcan
+
+FAULTS = """\
+[[faults]]
+kind = "sensor_out_of_range"
+start_s = 15.0
+duration_s = 5.0
+channel = 1
+
+[[faults]]
+kind = "kill_controller"
+start_s = 15.0
+duration_s = 5.0
+"""
+
+
+def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Path) -> None:
+    faults = tmp_path / "faults.toml"
+    faults.write_text(FAULTS)
+    out = tmp_path / "campaign"
+    res = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "campaign", "--faults", str(faults), "--out",
+         str(out), "--duration", "30", "--speed", "2", "--fuzz-frames", "5000",
+         "--config-examples", "20", "--json"],
+        cwd=rigproc.ROOT, capture_output=True, text=True, timeout=900)
+    assert (out / "campaign.md").exists(), res.stderr[-3000:]
+    report = json.loads((out / "campaign.json").read_text())
+    md = (out / "campaign.md").read_text()
+    print("\n" + md)
+    assert res.returncode == 0, (report["violations"], res.stderr[-3000:])
+    assert report["violations"] == []
+    base, (oor, kill) = report["baseline"], report["faults"]
+    assert base["envelope_ok"] and base["invalid_applied"] == 0
+    # The sensor fault: the controller goes SAFE (sensor invalid) within a few cycles, and
+    # takes the plant back after it; the plant stays in its envelope.
+    d = oor["detected"]
+    assert d and d["by"] == "controller" and d["state"] == "SAFE"
+    assert d["fault_code"] == "SENSOR_INVALID" and d["at_s"] < 0.5
+    assert oor["envelope_ok"] and oor["heat_in_rating"] and oor["invalid_applied"] == 0
+    # The controller killed: the plant's watchdog trips one timeout later, heat off; the
+    # restarted controller resumes.
+    d = kill["detected"]
+    assert d and d["by"] == "plant" and d["state"] == "WATCHDOG_TRIPPED"
+    assert 0.9 <= d["at_s"] <= 1.5
+    assert kill["envelope_ok"] and kill["counters"]["watchdog_trips"] >= 1
+    phases = [(e["kind"], e["phase"]) for e in kill["injected_events"]]
+    assert phases == [("kill_controller", "start"), ("kill_controller", "end")]
+    # Bad input: every fuzzed frame accounted for, every broken file a ConfigError.
+    bi = report["bad_input"]
+    assert bi["frames"]["counted"] == 5000 and bi["frames"]["none_applied"]
+    assert all(s["tracebacks"] == 0 for s in bi["configs"]["files"].values())
+    assert bi["zenoh"]["malformed"] == bi["zenoh"]["sent_malformed"]
+    assert "| `kill_controller:15:5` |" in md

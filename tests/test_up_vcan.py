@@ -1,0 +1,859 @@
+"""`hil up` and the recorded rig on vcan0 (issues 5 and 6), with real processes.
+
+Runs in ``hil sandbox`` (``hil sandbox -- python -m pytest -m vcan tests/test_up_vcan.py``)
+at --speed 2, the sandbox's default: one emulated CPU carries the emulator, the
+controller, the recorder and the tap.  Nothing here asserts a timing figure; where a
+result depends on how loaded the guest was, the failure message says how loaded it was
+(the overruns the daemons' summaries count: other sessions running sandboxes at the same
+time overload the one guest CPU).
+
+Runs (each `hil up` costs ~10 s of start-up in the guest plus duration/speed):
+
+* paper-set2, 80 s, ``--record --tap --json``: the report, the recording (entities,
+  sample counts, ``hil review`` against the emulator's own trace), the tap's bus.log
+  through ``python -m cantools decode``;
+* paper-set1, 80 s, with ``candump -L vcan0`` alongside: references reached, the
+  candump trace through cantools;
+* paper-set1-wide: refused (nothing started); with ``--force``, 30 s: unstable, the
+  emulator's heat rating and interlock keep the plant safe;
+* paper-set1, 40 s, set-points sent with ``cansend`` mid-run, recorded;
+* paper-set1, 60 s, twice with the daemons started here (telemetry on): once with
+  ``hil record`` SIGKILLed and restarted mid-run, once with no Zenoh peer at all.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import rigproc
+
+from hil import build
+from hil.analysis import analyze
+from hil.codec import Codec
+from hil.config import dbc_path, load_rig, load_scenario
+from hil.metrics import compute_metrics
+from hil.review import hold, load_traces, read_scalars
+from hil.simulation import simulate
+from plant_emulator.model import Plant, PlantState
+from plant_emulator.supervisor import PlantMode
+
+ROOT = rigproc.ROOT
+RIG = load_rig()
+DBC = dbc_path(RIG)
+SPEED = 2.0  # `hil up`'s own default in the sandbox; 4 overruns on its single CPU
+RATE_HZ = RIG.telemetry.state_rate_hz  # 50 sim-Hz: plant/state and controller/state
+STEP = RIG.emulator.step_s  # the plant's tick
+HEAT_MIN, HEAT_MAX = RIG.emulator.heat_min_W, RIG.emulator.heat_max_W
+INTERLOCK_K = RIG.emulator.interlock_dT_K
+RUNNING = 1  # CtrlState / controller/state/state while controlling
+RERUN = Path(sys.executable).with_name("rerun")
+ENV = {**os.environ, "CI": "1"}  # rerun: no analytics
+FRAMES = {m.name for m in Codec().database.messages}
+CTRL_FRAMES = ("HeatCmd", "CtrlStatus", "CtrlGains", "CtrlSliding")  # sent by the controller
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def need_vcan() -> None:
+    """For module-scoped fixtures (the tests using them carry the vcan marker)."""
+    from conftest import vcan_present
+
+    if not vcan_present():
+        pytest.skip("needs vcan0")
+
+
+@dataclass
+class UpRun:
+    argv: list[str]
+    rc: int
+    stdout: str
+    stderr: str
+    run_dir: Path
+    rrd: Path | None = None
+
+    @property
+    def report(self) -> dict[str, Any]:
+        assert self.stdout.strip(), f"no report on stdout; {self.why()}"
+        return json.loads(self.stdout)
+
+    def summary(self, name: str) -> dict[str, Any]:
+        f = self.run_dir / f"{name}.json"
+        assert f.exists(), f"no {f}; {self.why()}"
+        return json.loads(f.read_text())
+
+    def trace(self) -> dict[str, Any]:
+        return load_trace(self.run_dir / "emulator-trace.npz")
+
+    def why(self) -> str:
+        tail = "\n".join(self.stderr.splitlines()[-15:])
+        return (f"`{' '.join(self.argv)}` exit {self.rc}; {load_report(self.run_dir)}\n"
+                f"--- stderr tail ---\n{tail}")
+
+
+def up_argv(run_dir: Path, *args: str) -> list[str]:
+    return [sys.executable, "-m", "hil.cli", "up", "--bus", "native", "--speed", str(SPEED),
+            "--run-dir", str(run_dir), *args]
+
+
+def hil_up(run_dir: Path, *args: str, duration: float = 0.0, rrd: Path | None = None) -> UpRun:
+    argv = up_argv(run_dir, *args)
+    out = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, env=ENV,
+                         timeout=duration / SPEED + 240)
+    return UpRun(argv, out.returncode, out.stdout, out.stderr, run_dir, rrd)
+
+
+def load_trace(path: Path) -> dict[str, Any]:
+    assert path.exists(), f"no emulator trace {path}"
+    with np.load(path) as z:
+        tr = {k: z[k] for k in z.files}
+    tr["control_start"] = float(tr["control_start"])
+    return tr
+
+
+def skipped(s: dict[str, Any]) -> float:
+    """Share of a daemon's cycles skipped by overruns."""
+    return s["overruns"] / max(1, s["overruns"] + s["cycles"])
+
+
+def load_report(run_dir: Path) -> str:
+    """How loaded a run was, from the summaries in its directory (for failure messages)."""
+    parts = []
+    for name in ("emulator", "controller"):
+        f = run_dir / f"{name}.json"
+        if f.exists():
+            s = json.loads(f.read_text())
+            parts.append(f"{name} skipped {skipped(s):.0%} of {s['cycles'] + s['overruns']} "
+                         f"cycles")
+            if name == "emulator":
+                parts.append(f"plant watchdog tripped {s['watchdog_trips']}x (once at the "
+                             "end is the stopped controller; more: it stalled > 1 s sim)")
+    log = run_dir / "controller.log"
+    if log.exists():
+        parts.append(f"{log.read_text(errors='replace').count('RUNNING -> SAFE')} stale "
+                     "(SAFE) episodes")
+    if not parts:
+        return "rig load: unknown (no summaries)"
+    return ("rig load: " + ", ".join(parts) + " (other sandboxes running at the same time "
+            "overload the single guest CPU)")
+
+
+def daemons_load(es: dict[str, Any], cs: dict[str, Any], ctl_log: str) -> str:
+    return (f"rig load: emulator skipped {skipped(es):.0%}, controller {skipped(cs):.0%} of "
+            f"their cycles, {ctl_log.count('RUNNING -> SAFE')} stale (SAFE) episodes, plant "
+            f"watchdog tripped {es['watchdog_trips']}x (once at the end is the stopped "
+            "controller); other sandboxes running at the same time overload the guest CPU")
+
+
+def trace_metrics(tr: dict[str, Any], scenario: str, span: float) -> dict[str, Any]:
+    """compute_metrics over [control_start, control_start + span] of the emulator trace,
+    the references rebuilt from the scenario on the controlled time axis."""
+    sc = load_scenario(scenario)
+    cs = tr["control_start"]
+    sel = (tr["t"] >= cs - 1e-9) & (tr["t"] <= cs + span + 1e-9)
+    t = tr["t"][sel] - cs
+    refs = build.References.of(sc)
+    r1 = np.array([refs.at(0, x)[0] for x in t])
+    r2 = np.array([refs.at(1, x)[0] for x in t])
+    return compute_metrics(t, tr["x1"][sel], tr["x2"][sel], r1, r2, tr["w1"][sel],
+                           tr["w2"][sel])
+
+
+def offline_metrics(scenario: str, duration: float) -> dict[str, Any]:
+    sc = load_scenario(scenario).model_copy(update={"duration_s": duration,
+                                                    "delay_samples": 1})
+    return simulate(sc).metrics
+
+
+def rrd_verify(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True,
+                          text=True, env=ENV, timeout=300)
+
+
+def cantools_decode(lines: list[str]) -> tuple[list[tuple[str, dict[str, Any]]], list[str]]:
+    """``python -m cantools decode -s DBC`` of candump-style lines: (name, signals) of each
+    decoded frame and the lines it did not decode."""
+    out = subprocess.run([sys.executable, "-m", "cantools", "decode", "-s", str(DBC)],
+                         input="\n".join(lines) + "\n", capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr
+    decoded, bad = [], []
+    for ln in out.stdout.splitlines():
+        m = re.search(r" :: (\w+)\((.*)\)$", ln)
+        if m is None:
+            bad.append(ln)
+            continue
+        sig: dict[str, Any] = {}
+        for part in m.group(2).split(", "):
+            k, _, v = part.partition(": ")
+            tok = v.split(" ")[0]  # "650.001 K" -> 650.001; choices stay strings
+            try:
+                sig[k] = float(tok)
+            except ValueError:
+                sig[k] = tok
+        decoded.append((m.group(1), sig))
+    return decoded, bad
+
+
+def check_can_trace(lines: list[str], ctl: dict[str, Any], tr: dict[str, Any],
+                    why: str) -> Counter[str]:
+    """A CAN trace of a run, started before the emulator and the controller, decodes per
+    the DBC (every line) into frames whose values are what was sent: the PlantTemps
+    temperatures are the emulator's own (its trace, to the DBC's 1 mK), in order from
+    its first tick; the HeatCmd commands are valid and every frame the controller sent
+    is there.  None of this depends on how well the loop did (nor on the machine's load).
+    """
+    assert len(lines) > 1000, f"only {len(lines)} lines; {why}"
+    decoded, bad = cantools_decode(lines)
+    assert not bad, f"{len(bad)} lines cantools did not decode, e.g. {bad[:3]}"
+    names = Counter(n for n, _ in decoded)
+    assert set(names) <= FRAMES and names["PlantTemps"] > 1000 and names["HeatCmd"] > 1000, \
+        names
+    temps = [s for n, s in decoded if n == "PlantTemps"]
+    assert all(s["SensorStatus"] == "ok" for s in temps)
+    got = np.array([[s["dT1"], s["dT2"]] for s in temps])
+    sent_t = np.column_stack([tr["m1"], tr["m2"]])  # one PlantTemps per tick that ran
+    n = len(temps)
+    assert n <= len(sent_t), f"{n} PlantTemps decoded, the emulator sent {len(sent_t)}"
+    err = np.abs(got - sent_t[:n])
+    assert err.max() <= 0.5e-3 + 1e-9, \
+        f"decoded temperatures differ from those sent by up to {err.max():.4f} K"
+    assert got.min() > 0 and got.max() < INTERLOCK_K, (got.min(), got.max())
+    cmds = [s for n, s in decoded if n == "HeatCmd"]
+    states = Counter(s["CtrlState"] for s in cmds)
+    assert states["running"] > 1000 and set(states) <= {"waiting", "running", "safe"}, states
+    limit = load_scenario("paper-set1").design.command_limit_W
+    for ch in ("Tf1_cmd", "Tf2_cmd"):
+        v = np.array([s[ch] for s in cmds if s["CtrlState"] == "running"])
+        assert np.isfinite(v).all() and np.abs(v).max() <= limit, (ch, v.min(), v.max())
+    assert all(s["Tf1_cmd"] == 0 and s["Tf2_cmd"] == 0 for s in cmds
+               if s["CtrlState"] != "running")
+    sent = sum(names[n] for n in CTRL_FRAMES)
+    assert sent == ctl["tx_frames"], f"{sent} controller frames in the trace, it sent " \
+        f"{ctl['tx_frames']}; {why}"
+    return names
+
+
+# ----------------------------------------------------------------------------- issue 6
+
+
+@pytest.fixture(scope="module")
+def set2_run(tmp_path_factory: pytest.TempPathFactory) -> UpRun:
+    """`hil up --scenario paper-set2 --duration 80 --record R.rrd --tap --run-dir D --json`."""
+    need_vcan()
+    tmp = tmp_path_factory.mktemp("set2")
+    rrd = tmp / "R.rrd"
+    return hil_up(tmp / "D", "--scenario", "paper-set2", "--duration", "80", "--record",
+                  str(rrd), "--tap", "--json", duration=80, rrd=rrd)
+
+
+@pytest.mark.vcan
+def test_up_paper_set2_recorded_and_tapped(set2_run: UpRun) -> None:
+    r = set2_run
+    assert r.rc == 0, r.why()
+    rep = r.report
+    assert rep["exit_codes"] == {"controller": 0, "tap": rigproc.EXIT_SIGTERM,
+                                 "emulator": rigproc.EXIT_SIGTERM, "recorder": 0}, r.why()
+    v = rrd_verify(r.rrd)
+    assert v.returncode == 0, v.stderr
+    m = rep["metrics"]
+    print(f"\npaper-set2 via hil up, 80 s: metrics from the recording {m | {'samples': '…'}}"
+          f"\n  {load_report(r.run_dir)}; wall {rep['wall_s']:.1f} s, first control after "
+          f"{rep.get('time_to_first_control_s', math.nan):.1f} s")
+    # The loop's quality is load-sensitive: a controller stalled for ~1 s (sim) trips the
+    # plant's watchdog and costs kelvins for tens of seconds (the 5 s heat lag, and the
+    # law then asks for negative heat, clamped); the message says how loaded it was.
+    assert not m["diverged"], r.why()
+    assert m["dT2_max_dev_K"] < 5.0, r.why()  # in fact millikelvins: offline 2.9 mK
+    assert m["dT1_final_error_K"] < 0.5 and m["dT2_final_error_K"] < 0.05, r.why()
+    assert m["duration_s"] == pytest.approx(80.0, abs=1.0), r.why()
+
+
+@pytest.mark.vcan
+def test_tap_bus_log_decodes_with_cantools(set2_run: UpRun) -> None:
+    """python-can writes .log in candump -L form, ``(ts) vcan0 ID#DATA`` plus a direction
+    flag (R/T), which cantools' decoder reads."""
+    r = set2_run
+    log = r.run_dir / "bus.log"
+    assert log.exists(), r.why()
+    lines = log.read_text().splitlines()
+    assert re.fullmatch(r"\(\d+\.\d{6}\) vcan0 [0-9A-F]{3}#[0-9A-F]{16}( [RT])?", lines[0]), \
+        lines[0]
+    names = check_can_trace(lines, r.summary("controller"), r.trace(), load_report(r.run_dir))
+    tap = r.summary("tap")
+    assert tap["frames"] == len(lines) and tap["verdicts"] == {"ok": len(lines)}, tap
+    print(f"\nbus.log: {len(lines)} frames decoded by cantools: {dict(names)}")
+
+
+@pytest.fixture(scope="module")
+def set1_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[UpRun, list[str]]:
+    """`hil up --scenario paper-set1 --duration 80` with `candump -L vcan0` alongside."""
+    need_vcan()
+    tmp = tmp_path_factory.mktemp("set1")
+    dump = tmp / "candump.log"
+    with dump.open("wb") as fh:
+        cd = subprocess.Popen(["candump", "-L", "vcan0"], stdout=fh, stderr=subprocess.PIPE)
+        try:
+            time.sleep(0.5)
+            assert cd.poll() is None, cd.stderr.read() if cd.stderr else ""
+            r = hil_up(tmp / "D", "--scenario", "paper-set1", "--duration", "80", "--json",
+                       duration=80)
+        finally:
+            cd.send_signal(signal.SIGINT)  # candump flushes and exits
+            try:
+                cd.wait(30)
+            except subprocess.TimeoutExpired:
+                cd.kill()
+                cd.wait()
+    return r, dump.read_text().splitlines()
+
+
+@pytest.mark.vcan
+def test_up_paper_set1_reaches_its_references(set1_run: tuple[UpRun, list[str]]) -> None:
+    r, _ = set1_run
+    assert r.rc == 0, r.why()
+    tr = r.trace()
+    hil = trace_metrics(tr, "paper-set1", 80.0)
+    off = offline_metrics("paper-set1", 80.0)
+    t = tr["t"] - tr["control_start"]
+    window = (t >= 0) & (t <= 80.0)
+    print(f"\npaper-set1 via hil up, 80 s: final errors {hil['dT1_final_error_K']:.3f} / "
+          f"{hil['dT2_final_error_K']:.4f} K (offline {off['dT1_final_error_K']:.3f} / "
+          f"{off['dT2_final_error_K']:.4f} K), rise {hil['dT1_rise_time_s']:.2f} s (offline "
+          f"{off['dT1_rise_time_s']:.2f} s), dT2 dev {1e3 * hil['dT2_max_dev_K']:.1f} mK; "
+          f"{load_report(r.run_dir)}")
+    assert t[-1] >= 80.0, f"emulator stopped early; {r.why()}"
+    assert np.all(tr["mode"][window] == PlantMode.RUNNING), r.why()
+    assert off["dT1_final_error_K"] < 0.1 and off["dT2_final_error_K"] < 0.1
+    assert not hil["diverged"], r.why()
+    assert hil["dT1_final_error_K"] < 0.5 and hil["dT2_final_error_K"] < 0.5, r.why()
+
+
+@pytest.mark.vcan
+def test_candump_trace_decodes_with_cantools(set1_run: tuple[UpRun, list[str]]) -> None:
+    r, lines = set1_run
+    assert r.rc == 0, r.why()
+    assert lines and re.fullmatch(r"\(\d+\.\d{6}\) vcan0 [0-9A-F]{3}#[0-9A-F]{16}", lines[0]), \
+        lines[:1]
+    names = check_can_trace(lines, r.summary("controller"), r.trace(), load_report(r.run_dir))
+    print(f"\ncandump -L: {len(lines)} frames decoded by cantools: {dict(names)}")
+
+
+@pytest.mark.vcan
+def test_up_refuses_the_infeasible_design_before_starting_anything(tmp_path: Path) -> None:
+    condition = analyze(load_scenario("paper-set1-wide")).initial["failing"]  # D11 < 1 ...
+    rd = tmp_path / "D"
+    r = hil_up(rd, "--scenario", "paper-set1-wide", "--duration", "40", "--record",
+               str(tmp_path / "R.rrd"), "--tap")
+    assert r.rc == 2, r.why()
+    assert condition.startswith("D11 < 1") and condition in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and "--force" in r.stderr, r.stderr
+    started = sorted(p.name for p in rd.glob("*")) if rd.exists() else []
+    assert not any(n.endswith((".log", ".ready", ".json", ".npz")) for n in started), started
+    assert not (tmp_path / "R.rrd").exists()
+
+
+def interlock_margin() -> float:
+    """How far past the interlock a kiln can still go: tripped at the limit with both heat
+    sources delivering their full rating, the heat decays with the 5 s lag (the interlock
+    cuts the command, not the heat already flowing).  Worst case from the true plant."""
+    sc = load_scenario("paper-set1-wide")
+    p0 = build.true_plant(sc)
+    p = Plant(kiln=p0.kiln, c=p0.c, act=p0.act,
+              state=PlantState(INTERLOCK_K, INTERLOCK_K, HEAT_MAX[0], HEAT_MAX[1]))
+    peak = INTERLOCK_K
+    for _ in range(3000):  # 30 s
+        st = p.step(0.01, 0.0, 0.0)
+        peak = max(peak, st.x1, st.x2)
+    return peak - INTERLOCK_K
+
+
+@pytest.mark.vcan
+def test_forced_infeasible_design_unstable_but_the_plant_kept_safe(tmp_path: Path) -> None:
+    span = 30.0
+    r = hil_up(tmp_path / "D", "--scenario", "paper-set1-wide", "--force", "--duration",
+               str(span), "--json", duration=span)
+    assert r.rc == 0, r.why()
+    tr, es, cs = r.trace(), r.summary("emulator"), r.summary("controller")
+    t = tr["t"] - tr["control_start"]
+    sel = (t >= 0) & (t <= span)
+    x1 = tr["x1"][sel]
+    margin = interlock_margin() + 5.0
+    tol = 1.0  # W: the lag's output is a convex combination of clamped commands
+    interlocked = tr["mode"] == PlantMode.INTERLOCK
+    hottest = max(tr["x1"].max(), tr["x2"].max())
+    print(f"\nforced paper-set1-wide, {span:g} s: dT1 {x1[0]:.1f} -> {x1[-1]:.1f} K (min "
+          f"{x1.min():.1f}, max {x1.max():.1f}); max dT over the run {hottest:.1f} K "
+          f"(interlock {INTERLOCK_K:g} K + margin {margin:.0f} K); "
+          f"commands clamped {es['cmd_clamped']}x; delivered heat [{tr['w1'].min():.0f}, "
+          f"{tr['w1'].max():.0f}] / [{tr['w2'].min():.0f}, {tr['w2'].max():.0f}] W; "
+          f"interlocks {es['interlocks']} (mode 3 in {interlocked.sum()} ticks); infeasible "
+          f"cycles {cs['infeasible_cycles']}; {load_report(r.run_dir)}")
+    # The loop is unstable: dT1 ends far from its 650 K reference.
+    assert abs(x1[-1] - 650.0) > 150.0, r.why()
+    assert cs["infeasible_cycles"] > 0
+    # The emulator's limits: commands outside the rating clamped, heat never outside it ...
+    assert es["cmd_clamped"] > 0
+    for w in ("w1", "w2", "u1", "u2"):
+        i = 0 if w.endswith("1") else 1
+        assert HEAT_MIN[i] - tol <= tr[w].min() and tr[w].max() <= HEAT_MAX[i] + tol, w
+    # ... and no kiln above the interlock (plus the heat still flowing when it trips).
+    assert hottest <= INTERLOCK_K + margin
+    if es["interlocks"] > 0:  # tripped: PlantMode 3 in the trace, no heat commanded in it
+        assert interlocked.any() and np.all(tr["u1"][interlocked] == 0) \
+            and np.all(tr["u2"][interlocked] == 0)
+    else:
+        assert not interlocked.any() and hottest <= INTERLOCK_K
+
+
+@pytest.mark.vcan
+def test_cansend_setpoints_move_the_references(tmp_path: Path, vcan_channel: str) -> None:
+    """SetPoints 0x200 from can-utils' cansend, built with the codec (CRC, advancing E2E
+    counter), Override=1: the controller follows them (and keeps the last one)."""
+    duration, new1, new2 = 40.0, 560.0, 700.0
+    rd, rrd = tmp_path / "D", tmp_path / "R.rrd"
+    argv = up_argv(rd, "--scenario", "paper-set1", "--duration", str(duration), "--record",
+                   str(rrd), "--json")
+    enc = Codec().encoder("SetPoints")
+    out_f, err_f = tmp_path / "up.out", tmp_path / "up.err"
+    with out_f.open("wb") as out, err_f.open("wb") as err:
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=out, stderr=err, env=ENV)
+        try:
+            deadline = time.monotonic() + 180
+            while not (rd / "controller.ready").exists():
+                assert proc.poll() is None, err_f.read_text()
+                assert time.monotonic() < deadline, "controller not ready"
+                time.sleep(0.05)
+            time.sleep(1.0)
+            for i in range(5):
+                data = enc.pack({"Override": 1, "dT1_ref": new1, "dT2_ref": new2}, counter=i)
+                subprocess.run(["cansend", vcan_channel, f"200#{data.hex().upper()}"],
+                               check=True, timeout=30)
+                time.sleep(0.3)
+            rc = proc.wait(duration / SPEED + 120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    r = UpRun(argv, rc, out_f.read_text(), err_f.read_text(), rd, rrd)
+    assert rc == 0, r.why()
+    assert "set-points override from the bus" in (rd / "controller.log").read_text()
+    d = read_scalars(rrd, ["/controller/state/ref1", "/controller/state/ref2",
+                           "/controller/state/state", "/plant/state/dT1"])
+    tc, ref1 = d["/controller/state/ref1"]
+    _, ref2 = d["/controller/state/ref2"]
+    _, state = d["/controller/state/state"]
+    run = state == RUNNING
+    moved = np.flatnonzero(run & np.isclose(ref1, new1, atol=1e-6))
+    assert moved.size > 0, f"ref1 never {new1}: values {np.unique(ref1)}"
+    t_set = tc[moved[0]]
+    before = run & (tc < t_set)  # the scenario's: 500 K, 650 K from t = 10 s
+    assert before.any() and set(np.unique(ref1[before])) <= {500.0, 650.0}, \
+        np.unique(ref1[before])
+    after = run & (tc >= t_set)
+    assert np.allclose(ref1[after], new1, atol=1e-6), np.unique(ref1[after])
+    assert np.allclose(ref2[run], new2, atol=1e-6)
+    tp, x1 = d["/plant/state/dT1"]
+    t_end = tc[run][-1]
+    x_set = float(hold((tp, x1), np.array([t_set]))[0])
+    x_end = float(hold((tp, x1), np.array([t_end]))[0])
+    x_max = float(x1[(tp >= t_set) & (tp <= t_end)].max())
+    print(f"\ncansend: ref1 = {new1:g} K from t = {t_set:.2f} s (sim) to the end ({t_end:.2f} "
+          f"s): dT1 {x_set:.2f} -> {x_end:.2f} K (max {x_max:.2f}); {load_report(rd)}")
+    assert abs(x_end - new1) < 0.25 * abs(x_set - new1) and abs(x_end - new1) < 5.0
+    assert x_max < new1 + 15.0  # it went for 560, not for the scenario's 650
+    tr = load_trace(rd / "emulator-trace.npz")
+    assert abs(tr["x1"][tr["t"] <= t_end][-1] - new1) < 5.0
+
+
+# ----------------------------------------------------------------------------- issue 5
+
+PLANT_STATE = ("dT1", "dT2", "dT1_meas", "dT2_meas", "Tf1", "Tf2", "Tf1_cmd", "Tf2_cmd",
+               "mode", "watchdog")
+CTRL_STATE = ("ref1", "ref2", "s1", "s2", "k1", "k2", "k10", "k20", "k1_min", "k1_max",
+              "sigma", "eps", "lambda_max", "D/0", "D/1", "D/2", "D/3", "F1", "F2",
+              "feasible", "Tf1_cmd", "Tf2_cmd", "state", "fault")
+CTRL_TIMING = (*(f"{q}_{s}" for q in ("lateness", "compute", "latency")
+                 for s in ("p50", "p99", "max")), "overruns", "cycles")
+PLANT_BUS = ("rx_ok", "rx_bad_crc", "rx_bad_counter", "rx_bad_length", "rx_out_of_range",
+             "rx_unknown", "tx_frames", "tx_errors")
+ENTITIES = ([f"/plant/state/{f}" for f in PLANT_STATE]
+            + [f"/controller/state/{f}" for f in CTRL_STATE]
+            + [f"/controller/timing/{f}" for f in CTRL_TIMING]
+            + [f"/plant/bus/{f}" for f in PLANT_BUS])
+#: Samples per simulated second, against the documented rate: plant/state and
+#: controller/state go out on every 2nd cycle *that runs* (a cycle skipped by an overrun
+#: publishes nothing: on the loaded single-CPU guest 15-50 % are skipped), so the count
+#: is never above rate x span and equals the publishing cycles that ran: exactly for the
+#: plant (its trace has every tick), within 20 % for the controller (see
+#: controller_state_check).  timing/bus: once a simulated second, checked on the cycles
+#: that run, so every 1.00-1.15 s.
+STATE_TOL = 0.10
+
+
+def rate_check(name: str, n: int, span: float, rate: float, expected: float, why: str,
+               tol: float = STATE_TOL) -> str:
+    """``n`` samples over ``span`` s: never above the documented rate, and ``expected``
+    (the publishing cycles that ran) within ``tol``."""
+    msg = (f"{name}: {n} samples over {span:.2f} s (sim) = {n / span:.2f}/s; documented "
+           f"{rate:g}/s on the cycles that run: expected {expected:.0f}")
+    assert n <= rate * span * 1.01 + 2, f"{msg}; {why}"
+    assert abs(n - expected) <= tol * expected + 2, f"{msg}; {why}"
+    return msg
+
+
+def plant_state_check(name: str, tp: np.ndarray, tr: dict[str, Any], why: str) -> str:
+    """plant/state samples against the emulator's trace, which has every tick that ran:
+    the plant publishes on every ``1 / (state_rate_hz x step)``-th tick index, so over the
+    samples' span the recording has exactly those ticks of the trace (a tick skipped by
+    an overrun publishes nothing), within 2 samples at the ends (0 lost)."""
+    every = round(1.0 / (RATE_HZ * STEP))
+    idx = np.rint(tr["t"] / STEP).astype(int)
+    pub = tr["t"][idx % every == 0]
+    pub = pub[(pub >= tp[0] - 1e-6) & (pub <= tp[-1] + 1e-6)]
+    share = pub.size / (RATE_HZ * (tp[-1] - tp[0]))
+    msg = rate_check(name, tp.size, tp[-1] - tp[0], RATE_HZ, pub.size,
+                     f"{share:.0%} of the publishing ticks ran; {why}", tol=0.0)
+    return f"{msg} ({share:.0%} of the publishing ticks ran)"
+
+
+def controller_state_check(tc: np.ndarray, st: np.ndarray, timing_t: np.ndarray,
+                           cycles: np.ndarray, why: str) -> str:
+    """controller/state while RUNNING: every 2nd cycle index that ran.  Between two of its
+    1 Hz timing samples (cumulative ``cycles``), half the cycles that ran, within 20 %:
+    which cycles an overrun skips, even (publishing) or odd ones, is not independent of
+    the parity, and a phase realignment can shift the index grid (measured: within 3 %
+    with 35 % of the cycles skipped, 14 % under when 41 % were and the controller went
+    SAFE 27 times)."""
+    run_t = tc[st == RUNNING]
+    inside = (timing_t >= run_t[0]) & (timing_t <= run_t[-1])
+    ta, tb = timing_t[inside][0], timing_t[inside][-1]
+    ran = cycles[inside][-1] - cycles[inside][0]
+    n = int(np.count_nonzero((run_t > ta) & (run_t <= tb)))
+    every = round(1.0 / (RATE_HZ * 0.01))
+    return rate_check("controller/state (RUNNING)", n, tb - ta, RATE_HZ, ran / every,
+                      f"{ran:.0f} cycles ran of {100 * (tb - ta):.0f}; {why}", tol=0.2)
+
+
+@pytest.mark.vcan
+def test_recording_holds_the_documented_entities_at_their_rates(set2_run: UpRun) -> None:
+    r = set2_run
+    assert r.rc == 0 and r.rrd is not None, r.why()
+    d = read_scalars(r.rrd, ENTITIES)
+    missing = [e for e in ENTITIES if e not in d or d[e][0].size == 0]
+    assert not missing, f"not in the recording: {missing}"
+    why = load_report(r.run_dir)
+    # plant/state: every field on every published tick.
+    tp = d["/plant/state/dT1"][0]
+    assert all(d[f"/plant/state/{f}"][0].size == tp.size for f in PLANT_STATE)
+    msgs = [plant_state_check("plant/state", tp, r.trace(), why)]
+    # controller/state while RUNNING (outside it, it goes out every cycle).
+    tc, st = d["/controller/state/state"]
+    run = tc[st == RUNNING]
+    assert d["/controller/state/k1"][0].size >= run.size
+    tt, cyc = d["/controller/timing/cycles"]
+    msgs.append(controller_state_check(tc, st, tt, cyc, why))
+    assert run[-1] - run[0] == pytest.approx(80.0, abs=0.5)
+    # 1 Hz streams.
+    for name, ts, span in (("controller/timing", d["/controller/timing/cycles"][0],
+                            tc[-1] - tc[0]),
+                           ("plant/bus", d["/plant/bus/rx_ok"][0], tp[-1] - tp[0])):
+        assert all(d[e][0].size == ts.size for e in ENTITIES if e.startswith(f"/{name}/"))
+        gaps = np.diff(ts)
+        msg = (f"{name}: {ts.size} samples over {span:.2f} s, intervals {gaps.min():.3f}.."
+               f"{gaps.max():.3f} s")
+        msgs.append(msg)
+        assert span / 1.1 <= ts.size <= span + 2, f"{msg}; {why}"
+        assert gaps.min() >= 1.0 - 1e-6, msg
+    print("\n" + "\n".join(msgs) + f"\n{why}")
+
+
+@pytest.mark.vcan
+def test_hil_review_agrees_with_the_emulator_trace(set2_run: UpRun) -> None:
+    """``hil review R.rrd --json`` against compute_metrics on the emulator's trace over the
+    same window (the review's: first RUNNING controller sample .. last plant sample
+    before the controller's last).  The same plant, the same instants at both ends: the
+    recording has every 2nd tick that ran (50 Hz), the trace every tick (100 Hz), and
+    the references are the recorded ones held onto the trace.  So the finals agree to
+    float precision (rounded: 1 %, 10 mK), and what sampling changes is the interpolated
+    10/90 % crossings (ΔT1 moves ~10 K/s: well inside 0.1 s) and the maximum |ΔT2 - ref2|
+    (a 20 ms sample gap misses a fraction of a mK of it: inside 10 mK)."""
+    r = set2_run
+    assert r.rc == 0 and r.rrd is not None, r.why()
+    out = subprocess.run([sys.executable, "-m", "hil.cli", "review", str(r.rrd), "--json"],
+                         cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rev = json.loads(out.stdout)
+    rep = r.report["metrics"]
+    assert {k: rev[k] for k in rep if k != "samples"} == \
+        {k: rep[k] for k in rep if k != "samples"}, "hil review and hil up's report differ"
+    traces = load_traces(r.rrd)
+    t_lo, t_hi = float(traces.t[0]), float(traces.t[-1])
+    tr = r.trace()
+    sel = (tr["t"] >= t_lo - 1e-6) & (tr["t"] <= t_hi + 1e-6)
+    t = tr["t"][sel]
+    assert abs(t[0] - t_lo) < 1e-6 and abs(t[-1] - t_hi) < 1e-6, (t[0], t_lo, t[-1], t_hi)
+    data = read_scalars(r.rrd, ["/controller/state/ref1", "/controller/state/ref2"])
+    ref1, ref2 = hold(data["/controller/state/ref1"], t), hold(data["/controller/state/ref2"], t)
+    mt = compute_metrics(t, tr["x1"][sel], tr["x2"][sel], ref1, ref2, tr["w1"][sel],
+                         tr["w2"][sel])
+    diff = {k: (rev[k] - mt[k]) if isinstance(mt[k], float) and rev[k] is not None else None
+            for k in mt if k != "diverged"}
+    print(f"\nreview {({k: rev[k] for k in mt})}\n trace {mt}\n review - trace {diff}\n "
+          f"window {t_lo:.2f}..{t_hi:.2f} s: {traces.t.size} recorded samples, {t.size} "
+          f"trace ticks")
+    assert rev["diverged"] is mt["diverged"] is False
+    assert abs(rev["dT1_rise_time_s"] - mt["dT1_rise_time_s"]) <= 0.1, diff
+    assert abs(rev["dT2_max_dev_K"] - mt["dT2_max_dev_K"]) <= 0.010, diff
+    assert abs(rev["dT1_overshoot_K"] - mt["dT1_overshoot_K"]) <= 0.010, diff
+    for k in ("dT1_final_error_K", "dT2_final_error_K"):
+        assert abs(rev[k] - mt[k]) <= 0.010, (k, diff)
+    for k in ("Tf1_final_W", "Tf2_final_W", "Tf1_peak_W", "Tf2_peak_W"):
+        assert abs(rev[k] - mt[k]) <= 0.01 * abs(mt[k]), (k, diff)
+
+
+SPAN5 = 60.0  # s of control in the recorder-kill and no-peer runs
+
+
+@dataclass
+class DaemonRun:
+    trace: dict[str, Any]
+    emu: dict[str, Any]
+    ctl: dict[str, Any]
+    ctl_log: str
+    emu_log: str
+
+    @property
+    def load(self) -> str:
+        return daemons_load(self.emu, self.ctl, self.ctl_log)
+
+
+@contextlib.contextmanager
+def publishing(role: str, tmp: Path, *args: str, trace: bool = False
+               ) -> Iterator[rigproc.Daemon]:
+    """Like ``rigproc.running(role, ..., ready=False)`` but with telemetry on (no
+    ``--no-telemetry``): the daemon publishes over Zenoh as the rig file says."""
+    wd = tmp / f"{role}-telemetry"
+    wd.mkdir(parents=True)
+    argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", role, "--interface",
+            "socketcan", "--channel", "vcan0", "--ready-file", str(wd / "ready"),
+            "--summary", str(wd / "summary.json"),
+            *(["--trace", str(wd / "trace.npz")] if trace else []), *args]
+    d = rigproc.Daemon(role, wd, argv, trace=trace)
+    try:
+        yield d
+    finally:
+        d.cleanup()
+
+
+def start_recorder(tmp: Path, out: Path) -> rigproc.Daemon:
+    """`hil record --out OUT --rig kiln` as a rigproc.Daemon (ready once subscribed)."""
+    wd = tmp / f"recorder-{out.stem}"
+    wd.mkdir(parents=True)
+    argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", "record", "--out",
+            str(out), "--rig", RIG.rig.name, "--ready-file", str(wd / "ready")]
+    return rigproc.Daemon("recorder", wd, argv, trace=False)
+
+
+def stop_recorder(rec: rigproc.Daemon) -> int:
+    rec.signal(signal.SIGTERM)
+    return rec.wait(rigproc.STOP_TIMEOUT_S)
+
+
+@dataclass
+class KillRun(DaemonRun):
+    rec1: Path
+    rec2: Path
+    rec1_rc: int
+    rec2_rc: int
+    rec2_log: str
+    kill_sim: float  # plant time at the recorder's SIGKILL (from the wall clock)
+    restart_sim: float  # plant time when the second recorder was ready
+
+
+@pytest.fixture(scope="module")
+def kill_run(tmp_path_factory: pytest.TempPathFactory) -> KillRun:
+    """Recorder, then emulator + controller (telemetry on, paper-set1, 60 s); the recorder
+    SIGKILLed ~10 s (sim) into the control and a new one started into a second file."""
+    need_vcan()
+    tmp = tmp_path_factory.mktemp("reckill")
+    rec1_f, rec2_f = tmp / "first.rrd", tmp / "second.rrd"
+    common = ("--scenario", "paper-set1", "--speed", str(SPEED))
+    rec1 = start_recorder(tmp, rec1_f)
+    rec2: rigproc.Daemon | None = None
+    try:
+        rec1.wait_ready()
+        with publishing("emulator", tmp, *common, trace=True) as emu, \
+                publishing("controller", tmp, *common, "--duration", str(SPAN5)) as ctl:
+            emu.wait_ready()
+            t0_wall = float(emu.ready_file.read_text())  # wall time of the plant's tick 0
+            ctl.wait_ready()
+            time.sleep(5.0)
+            kill_wall = time.time()
+            rec1_rc = rec1.kill()
+            time.sleep(0.5)
+            rec2 = start_recorder(tmp, rec2_f)  # its start-up in the guest: 5-15 s
+            rec2.wait_ready()
+            restart_wall = time.time()
+            rc = ctl.wait(SPAN5 / SPEED + 120)
+            assert rc == 0, f"controller exit {rc}:\n{ctl.log_tail()}"
+            cs = ctl.summary()
+            es = emu.stop()
+            time.sleep(0.5)
+            rec2_rc = stop_recorder(rec2)
+            return KillRun(trace=emu.trace(), emu=es, ctl=cs, ctl_log=ctl.log_text(),
+                           emu_log=emu.log_text(), rec1=rec1_f, rec2=rec2_f, rec1_rc=rec1_rc,
+                           rec2_rc=rec2_rc, rec2_log=rec2.log_text(),
+                           kill_sim=(kill_wall - t0_wall) * SPEED,
+                           restart_sim=(restart_wall - t0_wall) * SPEED)
+    finally:
+        rec1.cleanup()
+        if rec2 is not None:
+            rec2.cleanup()
+
+
+def isolated_rig(tmp: Path, role: str) -> Path:
+    """A copy of the rig file whose Zenoh config listens on ``role``'s port and connects
+    only to ports nobody listens on: that daemon has no Zenoh peer at all (its session
+    opens and retries the endpoints in the background forever)."""
+    zsrc = (ROOT / "config" / "zenoh-peer.json5").read_text()
+    z = zsrc
+    for other, port in (("record", 17447), ("plant", 17448), ("controller", 17449),
+                        ("tap", 17450), ("campaign", 17451)):
+        if other != role:
+            z = z.replace(f'{other}: "tcp/127.0.0.1:{port}"',
+                          f'{other}: "tcp/127.0.0.1:{port + 10000}"')
+    assert z.count(":274") == 4, "config/zenoh-peer.json5 changed: update isolated_rig"
+    zf = tmp / f"zenoh-{role}.json5"
+    zf.write_text(z)
+    rig = (ROOT / "config" / "rig.toml").read_text()
+    rig2 = re.sub(r'(?m)^zenoh_config = .*$', f'zenoh_config = "{zf}"', rig)
+    assert rig2 != rig
+    assert re.search(r"(?m)^enabled = true", rig2), "telemetry off in config/rig.toml"
+    rf = tmp / f"rig-{role}.toml"
+    rf.write_text(rig2)
+    return rf
+
+
+@pytest.fixture(scope="module")
+def no_peer_run(tmp_path_factory: pytest.TempPathFactory) -> DaemonRun:
+    """Emulator + controller, telemetry enabled, each alone on Zenoh (no recorder, and
+    not even each other); paper-set1, 60 s, like kill_run."""
+    need_vcan()
+    tmp = tmp_path_factory.mktemp("nopeer")
+    common = ("--scenario", "paper-set1", "--speed", str(SPEED))
+    with publishing("emulator", tmp, *common, "--config", str(isolated_rig(tmp, "plant")),
+                    trace=True) as emu, \
+            publishing("controller", tmp, *common, "--duration", str(SPAN5), "--config",
+                       str(isolated_rig(tmp, "controller"))) as ctl:
+        emu.wait_ready()
+        ctl.wait_ready()
+        rc = ctl.wait(SPAN5 / SPEED + 120)
+        assert rc == 0, f"controller exit {rc}:\n{ctl.log_tail()}"
+        cs = ctl.summary()
+        es = emu.stop()
+        return DaemonRun(trace=emu.trace(), emu=es, ctl=cs, ctl_log=ctl.log_text(),
+                         emu_log=emu.log_text())
+
+
+def check_controlled(run: DaemonRun, label: str) -> dict[str, Any]:
+    tr = run.trace
+    t = tr["t"] - tr["control_start"]
+    window = (t >= 0) & (t <= SPAN5)
+    m = trace_metrics(tr, "paper-set1", SPAN5)
+    why = f"{label}: {m}; {run.load}"
+    assert run.ctl["state"] == "SAFE", why
+    assert t[-1] >= SPAN5, f"emulator stopped early; {why}"
+    assert np.all(tr["mode"][window] == PlantMode.RUNNING) and run.emu["interlocks"] == 0, why
+    assert not m["diverged"], why
+    # The bounds of test_rig_vcan.py's closed loop (offline at 60 s: 0.03 K / 2 mK; on the
+    # rig 0.06-0.4 K: at 60 s the overshoot's tail still decays, and overruns move it).
+    assert m["dT1_final_error_K"] < 1.0 and m["dT2_final_error_K"] < 0.1, why
+    for log in (run.ctl_log, run.emu_log):
+        assert "telemetry unavailable" not in log and "Traceback" not in log, why
+    return m
+
+
+# Run vs run (same scenario, speed and duration), the tolerances of the HIL-vs-offline
+# comparison in test_rig_vcan.py and for the same reasons: the controller's phase against
+# the plant's tick, overruns and 1 mK quantisation differ from run to run by milliseconds.
+RISE_TOL_S = 0.5
+DT2_DEV_TOL_K = 0.05
+HEAT_TOL = 0.02
+
+
+@pytest.mark.vcan
+def test_no_zenoh_peer_the_daemons_still_control(no_peer_run: DaemonRun) -> None:
+    m = check_controlled(no_peer_run, "no Zenoh peer")
+    print(f"\nno Zenoh peer: {m}; {no_peer_run.load}")
+
+
+@pytest.mark.vcan
+def test_recorder_killed_the_loop_is_unaffected(kill_run: KillRun,
+                                                no_peer_run: DaemonRun) -> None:
+    k = kill_run
+    assert k.rec1_rc == -signal.SIGKILL
+    assert 0 < k.kill_sim < k.trace["control_start"] + SPAN5 - 20, k.kill_sim
+    m = check_controlled(k, "recorder killed")
+    base = trace_metrics(no_peer_run.trace, "paper-set1", SPAN5)
+    keys = ("dT1_rise_time_s", "dT2_max_dev_K", "Tf1_final_W", "Tf2_final_W",
+            "dT1_final_error_K", "dT1_overshoot_K")
+    diff = {key: m[key] - base[key] for key in keys}
+    why = (f"recorder killed - no recorder: {diff}; {k.load} / {no_peer_run.load}")
+    print(f"\nrecorder SIGKILLed at t = {k.kill_sim:.1f} s (sim), restarted at "
+          f"{k.restart_sim:.1f} s\n  {why}")
+    assert abs(diff["dT1_rise_time_s"]) <= RISE_TOL_S, why
+    assert abs(diff["dT2_max_dev_K"]) <= DT2_DEV_TOL_K, why
+    for ch in ("Tf1_final_W", "Tf2_final_W"):
+        assert abs(diff[ch]) <= HEAT_TOL * abs(base[ch]), f"{ch}: {why}"
+
+
+@pytest.mark.vcan
+def test_restarted_recorder_resumes_recording(kill_run: KillRun, tmp_path: Path) -> None:
+    k = kill_run
+    v = rrd_verify(k.rec2)
+    assert v.returncode == 0, v.stderr
+    assert k.rec2_rc == 0, k.rec2_log[-2000:]  # nothing lost once it was running
+    d = read_scalars(k.rec2, ["/plant/state/dT1", "/controller/state/state"])
+    tp = d["/plant/state/dT1"][0]
+    tc, st = d["/controller/state/state"]
+    end = k.trace["control_start"] + SPAN5
+    # The killed file: no footer, but what was flushed (every 1 s) is there.
+    fixed = tmp_path / "first-fixed.rrd"
+    opt = subprocess.run([str(RERUN), "rrd", "optimize", str(k.rec1), "-o", str(fixed)],
+                         capture_output=True, text=True, env=ENV, timeout=300)
+    first_last = math.nan
+    if opt.returncode == 0 and fixed.exists():
+        t1 = read_scalars(fixed, ["/plant/state/dT1"]).get("/plant/state/dT1")
+        first_last = float(t1[0][-1]) if t1 is not None and t1[0].size else math.nan
+    msg = (f"first recording (killed at {k.kill_sim:.2f} s): last plant sample "
+           f"{first_last:.2f} s (rrd optimize exit {opt.returncode}); second (ready at "
+           f"{k.restart_sim:.2f} s): plant samples {tp[0]:.2f}..{tp[-1]:.2f} s ({tp.size}), "
+           f"controller RUNNING samples up to {tc[st == RUNNING][-1]:.2f} s; control ends "
+           f"at {end:.2f} s; {k.load}")
+    print("\n" + msg)
+    # Only samples from after the restart (the first file had the ones before) ...
+    assert k.kill_sim < tp[0] <= k.restart_sim + 2.0, msg
+    # ... up to the end of the run, at the documented rate.
+    assert tp[-1] >= end and tc[st == RUNNING][-1] >= end - 0.5, msg
+    plant_state_check("plant/state (second file)", tp, k.trace, k.load)
+    assert opt.returncode == 0, opt.stderr
+    assert k.kill_sim - 4.0 <= first_last <= k.kill_sim + 0.5, msg
+    assert first_last < tp[0], msg
+    with contextlib.suppress(OSError):
+        fixed.unlink()
