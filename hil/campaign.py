@@ -699,8 +699,9 @@ def markdown(result: dict[str, Any]) -> str:
              "from the baseline run without a fault.  Safety verdict: "
              f"**{'PASS' if not result['violations'] else 'FAIL'}**.", "",
              "| fault | detected (by, after, as) | max dev from baseline | peak ΔT | envelope "
-             "| invalid applied | unverified | recovery | recording | rejected by plant / ctrl |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| invalid applied | unverified | recovery | recording | rejected by plant / ctrl "
+             "| overruns plant / ctrl |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def fmt(v: Any, unit: str = "") -> str:
         if v is None:
@@ -722,18 +723,25 @@ def markdown(result: dict[str, Any]) -> str:
             f" ({rec.get('lost', '?')} lost)" if rec else "")
         env = "ok" if r.get("envelope_ok") and r.get("heat_in_rating") else "**LEFT**"
         if "error" in r:
-            lines.append(f"| `{r['fault']}` | {r['error']} |||||||||")
+            lines.append(f"| `{r['fault']}` | {r['error']} ||||||||||")
             continue
         lines.append(
             f"| `{r['fault']}` | {det} | {fmt(r.get('max_dev_K'), ' K')} | "
             f"{fmt(r.get('peak_dT_K'), ' K')} | {env} | {r.get('invalid_applied')} | "
             f"{fmt(r.get('unverified_applied'))} | "
             f"{'not within the run' if r.get('recovery_s') is None else fmt(r['recovery_s'], ' s')}"
-            f" | {recs} | {rej} / {fmt(rej_c)} |")
+            f" | {recs} | {rej} / {fmt(rej_c)} | {fmt(c.get('overruns'))} / "
+            f"{fmt(r.get('controller_overruns'))} |")
     b = result.get("baseline", {})
+    bc = b.get("counters", {})
     lines += ["", f"Baseline (no fault): peak ΔT {fmt(b.get('peak_dT_K'), ' K')}, recording "
               f"{'complete' if b.get('recording_complete') else 'INCOMPLETE'}, invalid applied "
-              f"{b.get('invalid_applied')}.", ""]
+              f"{b.get('invalid_applied')}, overruns plant / ctrl {fmt(bc.get('overruns'))} / "
+              f"{fmt(b.get('controller_overruns'))} (ticks / cycles skipped, of 100 per "
+              "simulated second each: the load of the machine shows here and in every "
+              "deviation).", ""]
+    if result.get("notes"):
+        lines += ["## Findings", "", *[f"- {n}" for n in result["notes"]], ""]
     bi = result.get("bad_input", {})
     if bi:
         lines += ["## Bad input", ""]

@@ -34,6 +34,7 @@ class Child:
     argv: Sequence[str]
     run_dir: Path
     env: dict[str, str] | None = None
+    nice: int = 0  # > 0: lower priority (telemetry must never starve the control path)
     proc: subprocess.Popen | None = field(default=None, repr=False)
     started: float = 0.0
 
@@ -82,9 +83,11 @@ class Supervisor:
         """Start a child without waiting for it (see :meth:`wait_ready`)."""
         child.ready_file.unlink(missing_ok=True)
         fh = child.log_file.open("wb")
+        nice = child.nice
         child.proc = subprocess.Popen(list(child.argv), stdout=fh, stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL, env=child.env,
-                                      start_new_session=True)
+                                      start_new_session=True,
+                                      preexec_fn=(lambda: os.nice(nice)) if nice else None)
         fh.close()
         child.started = time.monotonic()
         self.children.append(child)

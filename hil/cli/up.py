@@ -26,6 +26,9 @@ from hil.supervisor import Child
 
 log = logging.getLogger("hil.up")
 
+#: The recorder and the tap run at this lower priority: when CPU is short (one emulated
+#: CPU in the sandbox), the emulator and the controller must win, never the telemetry.
+TELEMETRY_NICE = 10
 NATIVE_SPEED = 10.0
 SANDBOX_SPEED = 2.0
 
@@ -201,13 +204,14 @@ def run(args: argparse.Namespace) -> int:
             r = Child("recorder", [*py, "record", "--out", str(rec), "--rig", rig.rig.name,
                                    "--zenoh", str(zenoh_config_path(rig)),
                                    "--ready-file", str(run_dir / "recorder.ready"),
-                                   *(["--live"] if args.live else [])], run_dir)
+                                   *(["--live"] if args.live else [])], run_dir,
+                      nice=TELEMETRY_NICE)
             sup.start(r, ready_timeout=ready_timeout)
         if args.tap:
             tp = Child("tap", [*py, "tap", "--speed", str(args.speed), "--channel", channel,
                                "--every", "10",
                                "--log", str(run_dir / "bus.log"), "--rig", rig.rig.name],
-                       run_dir)
+                       run_dir, nice=TELEMETRY_NICE)
             tp.argv = [*tp.argv, "--ready-file", str(tp.ready_file), "--summary",
                        str(tp.summary_file),
                        *(["--config", str(args.config)] if args.config else [])]
