@@ -258,8 +258,11 @@ def set2_run(tmp_path_factory: pytest.TempPathFactory) -> UpRun:
     need_vcan()
     tmp = tmp_path_factory.mktemp("set2")
     rrd = tmp / "R.rrd"
+    # The whole rig at once (recorder, tap, emulator, controller) is the heaviest load the
+    # single emulated CPU gets: at 2x even a quiet machine skipped 30-45 % of the cycles,
+    # so this run goes at 1x (the last --speed wins).
     return hil_up(tmp / "D", "--scenario", "paper-set2", "--duration", "80", "--record",
-                  str(rrd), "--tap", "--json", duration=80, rrd=rrd)
+                  str(rrd), "--tap", "--json", "--speed", "1", duration=80, rrd=rrd)
 
 
 @pytest.mark.vcan
