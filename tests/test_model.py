@@ -48,7 +48,7 @@ def hand_steady_state(dT1: float, dT2: float) -> tuple[float, float]:
 
 @pytest.mark.parametrize(
     ("dT", "expected"),
-    [((500.0, 700.0), (76000.0, 51500.0)),  # hand values: math.md section 4 start point
+    [((500.0, 700.0), (76000.0, 51500.0)),  # hand values: the paper's Set I start point
      ((650.0, 700.0), (103000.0, 36500.0))],  # after the Set I reference step
 )
 def test_steady_state_heat_by_hand(dT, expected):

@@ -5,7 +5,7 @@ Expected behaviour: the vectorised loop is the offline loop of
 :func:`hil.simulation.simulate` run for N plants at once, so N identical variants
 reproduce N copies of the scalar run, and each varied plant reproduces the scalar
 loop with that plant (same design).  The structured majorant follows from
-math.md §5 (every row of (f, B) carries 1/c: the true Δ = (ĉ/c - 1)·I).
+the re-derivation in the README (every row of (f, B) carries 1/c: the true Δ = (ĉ/c - 1)·I).
 """
 
 from __future__ import annotations
