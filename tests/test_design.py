@@ -72,7 +72,7 @@ def test_wide_range_infeasible(x):
 
 def test_wide_range_negative_k10():
     out = smc(WIDE).step(500.0, 700.0, 500.0, 700.0)
-    assert out.k10 == pytest.approx(-1948.0, abs=1.0)  # the re-derivation in the README: k10 ≈ −1948 K/s
+    assert out.k10 == pytest.approx(-1948.0, abs=1.0)  # README: k10 ≈ −1948 K/s
 
 
 def test_infeasible_message_names_condition_value_state():

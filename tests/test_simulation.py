@@ -50,7 +50,7 @@ def test_paper_sets_track(name):
     m = sim(name).metrics
     assert not m["diverged"]
     assert m["dT1_final_error_K"] < 0.5 and m["dT2_final_error_K"] < 0.5
-    assert m["dT2_max_dev_K"] < 0.05  # the re-derivation in the README: no visible dip, millikelvins
+    assert m["dT2_max_dev_K"] < 0.05  # README: no visible dip, millikelvins
     assert 10.0 < m["dT1_rise_time_s"] < 40.0
     # the heat that holds (650, 700) by eq. 40: 103 kW and 36.5 kW
     assert m["Tf1_final_W"] == pytest.approx(103000.0, rel=1e-3)
@@ -76,7 +76,7 @@ def test_wide_range_refused_and_diverges_when_forced():
     assert res.metrics["diverged"]
     assert not res.feasible and res.failing[0].startswith("D11")
     assert "k10" in res.why and "negative" in res.why
-    assert res.traces["k10"].min() == pytest.approx(-1948.0, abs=1.0)  # the re-derivation in the README
+    assert res.traces["k10"].min() == pytest.approx(-1948.0, abs=1.0)  # README
 
 
 def test_one_sample_delay_barely_changes_rise_time():
@@ -104,7 +104,7 @@ def test_paper_set2_sampled_stable_and_quiet():
 
 @functools.cache
 def thin_set2() -> Scenario:
-    """paper-set2 with φ = 0.3 K: below the rig's critical φ2 at σ = 3 (the re-derivation in the README)."""
+    """paper-set2 with φ = 0.3 K: below the rig's critical φ2 at σ = 3 (README)."""
     return with_design(load_scenario("paper-set2"), phi=(0.3, 0.3))
 
 
