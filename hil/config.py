@@ -15,7 +15,6 @@ consulted only for bus values the rig file leaves out (see :mod:`hil.bus`).
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -309,7 +308,3 @@ def load_codec(rig: Rig, rig_file: Path | None = None):  # -> hil.codec.Codec
 def zenoh_config_path(rig: Rig) -> Path:
     p = Path(rig.telemetry.zenoh_config)
     return p if p.is_absolute() else CONFIG_DIR / p
-
-
-def is_finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)

@@ -68,7 +68,3 @@ class SimClock:
 
     def sim(self, mono: float | None = None) -> float:
         return ((time.monotonic() if mono is None else mono) - self.start) * self.speed
-
-    def wall(self, sim_seconds: float) -> float:
-        """Wall duration of a simulated duration."""
-        return sim_seconds / self.speed
