@@ -24,7 +24,8 @@ echo "== ruff"
 .venv/bin/ruff check .
 
 echo "== host tests"
-run_pytest .venv/bin/python -m pytest -m "not vcan" -q "$@"
+# The sandbox's own tests need linux.uml, which bootstrap installs: missing, they fail.
+KILN_HIL_REQUIRE_SANDBOX=1 run_pytest .venv/bin/python -m pytest -m "not vcan" -q "$@"
 
 echo "== vcan tests"
 if [[ -e /sys/class/net/vcan0 ]]; then

@@ -36,6 +36,8 @@ def _uml() -> None:
     try:
         find_uml()
     except SandboxError as exc:
+        if os.environ.get("KILN_HIL_REQUIRE_SANDBOX") == "1":  # scripts/test.sh: never skip
+            pytest.fail(str(exc))
         pytest.skip(str(exc))
 
 
