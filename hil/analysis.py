@@ -12,6 +12,7 @@ from controller.kiln import bounds, feasible_2x2, lambda_max_2x2
 from controller.sampled import critical_phi, sampled_stability
 from hil import build
 from hil.config import Scenario
+from hil.errors import InfeasibleDesign
 
 #: Samples of delay the bus adds between the plant's sample and the applied command
 #: (the emulator applies a command at its next tick).
@@ -31,12 +32,21 @@ class Analysis:
     def feasible(self) -> bool:
         return bool(self.worst["feasible"]) and all(p["feasible"] for p in self.points)
 
-    def failing(self) -> str:
+    def refusal(self, *, detail: str = "no positive gains satisfy eq. 22") -> InfeasibleDesign:
+        """The error naming the first failing condition (call only when not feasible)."""
         for p in [self.initial, *self.points, self.worst]:
             if not p["feasible"]:
-                return (f"{p['failing']} (value {p['failing_value']:.5g}) at "
-                        f"dT = ({p['dT1']:.1f}, {p['dT2']:.1f})")
-        return ""
+                return InfeasibleDesign(p["failing"], p["failing_value"], (p["dT1"], p["dT2"]),
+                                        detail=detail)
+        raise ValueError("the design is feasible: nothing to refuse")
+
+    def failing(self) -> str:
+        """One line naming the first failing condition ('' when feasible)."""
+        if self.feasible:
+            return ""
+        e = self.refusal()
+        return (f"{e.condition} (value {e.value:.5g}) at "
+                f"dT = ({e.state[0]:.1f}, {e.state[1]:.1f})" if e.state else e.condition)
 
     def as_dict(self) -> dict:
         out = dict(self.initial)

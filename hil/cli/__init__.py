@@ -46,13 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in SUBCOMMANDS.values():
-        try:
-            mod = importlib.import_module(f"hil.cli.{module}")
-        except ModuleNotFoundError as exc:  # a subcommand still being built
-            if exc.name != f"hil.cli.{module}":
-                raise
-            continue
-        mod.add_parser(sub)
+        importlib.import_module(f"hil.cli.{module}").add_parser(sub)
     return parser
 
 

@@ -26,7 +26,6 @@ def run(args: argparse.Namespace) -> int:
     from controller.daemon import RECEIVES, main_controller
     from hil.analysis import analyze
     from hil.daemon import StopFlag
-    from hil.errors import InfeasibleDesign
 
     stop = StopFlag().install()
     setup = _daemon.load(args)
@@ -35,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
         log.warning("%s", w)
     if not res.feasible:
         if not args.force:
-            raise InfeasibleDesign(*_failing(res))
+            raise res.refusal()
         log.warning("running an INFEASIBLE design because of --force: %s", res.failing())
     with _daemon.opened(args, setup, role="controller", receive=RECEIVES,
                         standby_stop=stop) as opened:
@@ -47,9 +46,3 @@ def run(args: argparse.Namespace) -> int:
                                duration=args.duration, ready_file=args.ready_file,
                                summary_file=args.summary, stop=stop)
 
-
-def _failing(res) -> tuple[str, float, tuple[float, float]]:
-    for p in [res.initial, *res.points, res.worst]:
-        if not p["feasible"]:
-            return p["failing"], p["failing_value"], (p["dT1"], p["dT2"])
-    raise AssertionError("no failing point")

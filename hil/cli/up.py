@@ -67,7 +67,7 @@ def _validate(args: argparse.Namespace):
     """Load and check everything; raise ConfigError/InfeasibleDesign before any start."""
     from hil.analysis import analyze
     from hil.config import load_codec, load_rig, load_scenario, zenoh_config_path
-    from hil.errors import ConfigError, InfeasibleDesign
+    from hil.errors import ConfigError
     from hil.faults import parse_faults
 
     rig = load_rig(args.config)
@@ -92,11 +92,7 @@ def _validate(args: argparse.Namespace):
         raise ConfigError(f"--record: {args.record} should end in .rrd")
     res = analyze(sc)
     if not res.feasible and not args.force:
-        for p in [res.initial, *res.points, res.worst]:
-            if not p["feasible"]:
-                raise InfeasibleDesign(p["failing"], p["failing_value"], (p["dT1"], p["dT2"]),
-                                       detail="no positive gains satisfy eq. 22 "
-                                       "(--force runs it anyway)")
+        raise res.refusal(detail="no positive gains satisfy eq. 22 (--force runs it anyway)")
     return rig, sc
 
 
