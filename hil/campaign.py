@@ -363,7 +363,7 @@ def analyze_run(report: dict[str, Any], fault: str | None, *, rig: Any, codec: A
 
 def crafted_frames(codec: Any, rng: random.Random, n: int) -> list[Any]:
     """Random and crafted frames at the emulator, none of them a valid command from a
-    running controller (after tests/test_emulator_vcan.py, plus what cangen sends:
+    running controller (also used by the vcan fuzz test; it includes what cangen sends:
     random IDs, DLCs, extended and remote frames)."""
     import can
 

@@ -178,3 +178,100 @@ def running(role: str, tmp_path: Path, *args: str, ready: bool = True,
         yield d
     finally:
         d.cleanup()
+
+
+# ----------------------------------------------------------------------------- bus and metrics
+
+
+class BusRecorder:
+    """A python-can listener thread keeping (kernel timestamp, id, data) of chosen frames."""
+
+    def __init__(self, channel: str, names: tuple[str, ...]) -> None:
+        import threading
+
+        import can
+
+        from hil.codec import Codec
+
+        self.codec = Codec()
+        filters = [{"can_id": self.codec.frame_id(n), "can_mask": 0x7FF, "extended": False}
+                   for n in names]
+        self.bus = can.Bus(interface="socketcan", channel=channel, can_filters=filters)
+        self.frames: list[tuple[float, int, bytes]] = []
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self._th.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.05)
+            if msg is not None:
+                self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._th.join(5)
+        self.bus.shutdown()
+
+    def decoded(self, name: str, since: float = 0.0) -> list[tuple[float, dict[str, Any]]]:
+        """(kernel timestamp, signals) of every ``name`` frame since ``since``; each must
+        carry a valid CRC (only the rig's own daemons send on these IDs)."""
+        import can
+
+        fid = self.codec.frame_id(name)
+        out = []
+        for ts, arb, data in list(self.frames):
+            if arb == fid and ts >= since:
+                d = self.codec.decode_unchecked(can.Message(arbitration_id=arb, data=data,
+                                                            is_extended_id=False))
+                assert d.crc_ok, f"{name} with a bad CRC on the bus"
+                out.append((ts, d.signals))
+        return out
+
+    def wait_for(self, name: str, pred: Any, since: float, timeout: float) -> float:
+        """Kernel timestamp of the first ``name`` frame after ``since`` satisfying pred."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for ts, s in self.decoded(name, since):
+                if pred(s):
+                    return ts
+            time.sleep(0.05)
+        pytest.fail(f"no {name} frame matching the condition within {timeout} s",
+                    pytrace=False)
+
+
+def trace_metrics(tr: dict[str, Any], scenario: str, span: float) -> dict[str, Any]:
+    """compute_metrics over [control_start, control_start + span] of the emulator trace,
+    the references rebuilt from the scenario on the controlled time axis."""
+    import numpy as np
+
+    from hil import build
+    from hil.config import load_scenario
+    from hil.metrics import compute_metrics
+
+    sc = load_scenario(scenario)
+    cs = tr["control_start"]
+    sel = (tr["t"] >= cs - 1e-9) & (tr["t"] <= cs + span + 1e-9)
+    t = tr["t"][sel] - cs
+    refs = build.References.of(sc)
+    r1 = np.array([refs.at(0, x)[0] for x in t])
+    r2 = np.array([refs.at(1, x)[0] for x in t])
+    return compute_metrics(t, tr["x1"][sel], tr["x2"][sel], r1, r2, tr["w1"][sel],
+                           tr["w2"][sel])
+
+
+def offline_metrics(scenario: str, duration: float) -> dict[str, Any]:
+    """The offline twin: ``hil simulate`` of the scenario over ``duration`` with the one
+    sample of command delay the bus adds."""
+    from hil.config import load_scenario
+    from hil.simulation import simulate
+
+    sc = load_scenario(scenario).model_copy(update={"duration_s": duration,
+                                                    "delay_samples": 1})
+    return simulate(sc).metrics
+
+
+#: How far the emulator's trace may end short of control_start + duration: the
+#: controller stops on its own scenario origin, which can lead the emulator's
+#: control_start by up to two 10 ms ticks, and the emulator is stopped right after.
+TRACE_END_SLACK_S = 0.02

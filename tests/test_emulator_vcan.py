@@ -16,7 +16,6 @@ import socket
 import struct
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -25,10 +24,9 @@ import numpy as np
 import pytest
 import rigproc
 
-from hil import DBC_PATH, build
+from hil import DBC_PATH, build, campaign
 from hil.codec import Codec
 from hil.config import load_rig, load_scenario
-from hil.e2e import e2e_crc
 from plant_emulator.model import Coeffs, steady_state_input
 from plant_emulator.supervisor import PlantMode
 
@@ -50,39 +48,7 @@ def _sysfs_tx_packets(channel: str) -> int:
     return int(Path(f"/sys/class/net/{channel}/statistics/tx_packets").read_text())
 
 
-class Recorder:
-    """A python-can listener thread keeping (kernel timestamp, id, data) of chosen frames."""
-
-    def __init__(self, channel: str, names: tuple[str, ...]) -> None:
-        filters = [{"can_id": CODEC.frame_id(n), "can_mask": 0x7FF, "extended": False}
-                   for n in names]
-        self.bus = can.Bus(interface="socketcan", channel=channel, can_filters=filters)
-        self.frames: list[tuple[float, int, bytes]] = []
-        self._stop = threading.Event()
-        self._th = threading.Thread(target=self._run, daemon=True)
-        self._th.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            msg = self.bus.recv(0.05)
-            if msg is not None:
-                self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
-
-    def close(self) -> None:
-        self._stop.set()
-        self._th.join(5)
-        self.bus.shutdown()
-
-    def decoded(self, name: str) -> list[tuple[float, dict[str, float]]]:
-        fid = CODEC.frame_id(name)
-        out = []
-        for ts, arb, data in list(self.frames):
-            if arb == fid:
-                d = CODEC.decode_unchecked(can.Message(arbitration_id=arb, data=data,
-                                                       is_extended_id=False))
-                assert d.crc_ok, f"{name} with a bad CRC on the bus"
-                out.append((ts, d.signals))
-        return out
+Recorder = rigproc.BusRecorder
 
 
 # ----------------------------------------------------------------------------- candump
@@ -245,51 +211,9 @@ def meminfo(s: socket.socket) -> tuple[int, ...]:
 
 
 def crafted_frames(rng: random.Random, n: int) -> list[can.Message]:
-    """Frames aimed at what the emulator receives (HeatCmd 0x110, PlantCommand 0x201) and
-    at other DBC IDs: random DLC and payloads; valid CRC but out of range; replays of a
-    valid frame; none of them a valid command from a running controller."""
-    heat, pcmd = CODEC.frame_id("HeatCmd"), CODEC.frame_id("PlantCommand")
-    dbc_ids = [f.frame_id for f in CODEC.frames]
-    waiting = CODEC.encoder("HeatCmd").encode(CtrlState=0, Tf1_cmd=123456.5, Tf2_cmd=6543.5)
-    reset = CODEC.encoder("PlantCommand").encode(Command=1)
-    out: list[can.Message] = []
-    while len(out) < n:
-        kind = rng.random()
-        if kind < 0.25:  # random DLC and payload on a DBC ID
-            arb = rng.choice([heat, heat, pcmd, *dbc_ids])
-            data = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 8)))
-            if arb == heat and len(data) == 8:
-                d = CODEC.decode_unchecked(can.Message(arbitration_id=arb, data=data,
-                                                       is_extended_id=False))
-                if d.crc_ok and d.signals["CtrlState"] == 1:
-                    data = bytes([data[0] ^ 1]) + data[1:]  # never a valid running command
-        elif kind < 0.4:  # a valid running command with a corrupted CRC
-            arb = heat
-            b = bytearray(rng.getrandbits(64).to_bytes(8, "little"))
-            b[1] = (b[1] & 0x0F) | (1 << 4)  # CtrlState running
-            b[0] = e2e_crc(arb, bytes(b)) ^ rng.randint(1, 255)
-            data = bytes(b)
-        elif kind < 0.55:  # a valid frame cut to a shorter DLC
-            m = waiting if rng.random() < 0.5 else reset
-            k = rng.choice([0, 1, 2, 3, 4, 5, 6, 7])
-            arb, data = m.arbitration_id, bytes(m.data)[:k]
-        elif kind < 0.8:  # valid CRC, random counter, out of range (Tf1 raw or state)
-            arb = heat
-            word = rng.getrandbits(64)
-            if rng.random() < 0.5:
-                word = (word & ~(0xFFFFFF << 16)) | (rng.choice(
-                    [rng.randint(0x7A1201, 0x7FFFFF), rng.randint(0x800000, 0x85EDFF)]) << 16)
-            else:
-                word = (word & ~(0xF << 12)) | (rng.randint(4, 15) << 12)
-            b = bytearray(word.to_bytes(8, "little"))
-            b[0] = e2e_crc(arb, bytes(b))
-            data = bytes(b)
-        else:  # replays of one valid frame (only the first copy is new)
-            m = waiting if rng.random() < 0.5 else reset
-            arb, data = m.arbitration_id, bytes(m.data)
-        out.append(can.Message(arbitration_id=arb, data=data, dlc=len(data),
-                               is_extended_id=False))
-    return out
+    """Frames aimed at what the emulator receives and at other IDs, none of them a valid
+    command from a running controller: the campaign's generator (one definition)."""
+    return campaign.crafted_frames(CODEC, rng, n)
 
 
 def test_fuzzed_bus_never_applies_a_command_and_every_frame_is_accounted_for(

@@ -13,23 +13,18 @@ import itertools
 import math
 import subprocess
 import sys
-import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 import pytest
 import rigproc
 
-from hil import build
 from hil.analysis import analyze
 from hil.codec import Codec
 from hil.config import load_rig, load_scenario
-from hil.metrics import compute_metrics
-from hil.simulation import simulate
 from plant_emulator.supervisor import PlantMode
 
 CODEC = Codec()
@@ -61,72 +56,16 @@ DT2_DEV_TOL_K = 0.05
 HEAT_TOL = 0.02
 
 
-@dataclass
-class Recorder:
-    """A python-can listener thread: (kernel timestamp, id, data) of the chosen frames."""
 
-    channel: str
-    names: tuple[str, ...]
-    frames: list[tuple[float, int, bytes]] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        filters = [{"can_id": CODEC.frame_id(n), "can_mask": 0x7FF, "extended": False}
-                   for n in self.names]
-        self.bus = can.Bus(interface="socketcan", channel=self.channel, can_filters=filters)
-        self._stop = threading.Event()
-        self._th = threading.Thread(target=self._run, daemon=True)
-        self._th.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            msg = self.bus.recv(0.05)
-            if msg is not None:
-                self.frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
-
-    def close(self) -> None:
-        self._stop.set()
-        self._th.join(5)
-        self.bus.shutdown()
-
-    def decoded(self, name: str, since: float = 0.0) -> list[tuple[float, dict[str, Any]]]:
-        fid = CODEC.frame_id(name)
-        out = []
-        for ts, arb, data in list(self.frames):
-            if arb == fid and ts >= since:
-                d = CODEC.decode_unchecked(can.Message(arbitration_id=arb, data=data,
-                                                       is_extended_id=False))
-                out.append((ts, d.signals))
-        return out
-
-    def wait_for(self, name: str, pred: Any, since: float, timeout: float) -> float:
-        """Kernel timestamp of the first ``name`` frame after ``since`` satisfying pred."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for ts, s in self.decoded(name, since):
-                if pred(s):
-                    return ts
-            time.sleep(0.05)
-        pytest.fail(f"no {name} frame matching the condition within {timeout} s",
-                    pytrace=False)
+Recorder = rigproc.BusRecorder
 
 
 def hil_metrics(tr: dict[str, Any], sc_name: str, span: float = DURATION) -> dict[str, Any]:
-    """compute_metrics over [control_start, control_start + span] of the emulator trace,
-    the references rebuilt from the scenario on the controlled time axis."""
-    sc = load_scenario(sc_name)
-    cs = tr["control_start"]
-    sel = (tr["t"] >= cs - 1e-9) & (tr["t"] <= cs + span + 1e-9)
-    t = tr["t"][sel] - cs
-    refs = build.References.of(sc)
-    r1 = np.array([refs.at(0, x)[0] for x in t])
-    r2 = np.array([refs.at(1, x)[0] for x in t])
-    return compute_metrics(t, tr["x1"][sel], tr["x2"][sel], r1, r2, tr["w1"][sel],
-                           tr["w2"][sel])
+    return rigproc.trace_metrics(tr, sc_name, span)
 
 
 def offline_metrics(sc_name: str) -> dict[str, Any]:
-    sc = load_scenario(sc_name).model_copy(update={"duration_s": DURATION, "delay_samples": 1})
-    return simulate(sc).metrics
+    return rigproc.offline_metrics(sc_name, DURATION)
 
 
 def closed_loop(tmp_path: Path, channel: str, scenario: str, *ctrl_args: str,
@@ -162,7 +101,8 @@ def test_closed_loop_matches_the_offline_model(tmp_path: Path, vcan_channel: str
                                                scenario: str) -> None:
     tr, es, cs = closed_loop(tmp_path, vcan_channel, scenario)
     assert cs["state"] == "SAFE"  # said so on the bus at its clean stop
-    assert tr["t"][-1] >= tr["control_start"] + DURATION, "emulator stopped too early"
+    assert tr["t"][-1] >= tr["control_start"] + DURATION - rigproc.TRACE_END_SLACK_S, \
+        "emulator stopped too early"
     # Running throughout the controlled window (after the controller's clean stop the
     # plant's watchdog may trip before the emulator is stopped: that is outside it).
     t = tr["t"] - tr["control_start"]

@@ -48,7 +48,6 @@ from hil.codec import Codec
 from hil.config import dbc_path, load_rig, load_scenario
 from hil.metrics import compute_metrics
 from hil.review import hold, load_traces, read_scalars
-from hil.simulation import simulate
 from plant_emulator.model import Plant, PlantState
 from plant_emulator.supervisor import PlantMode
 
@@ -160,24 +159,8 @@ def daemons_load(es: dict[str, Any], cs: dict[str, Any], ctl_log: str) -> str:
             "controller); other sandboxes running at the same time overload the guest CPU")
 
 
-def trace_metrics(tr: dict[str, Any], scenario: str, span: float) -> dict[str, Any]:
-    """compute_metrics over [control_start, control_start + span] of the emulator trace,
-    the references rebuilt from the scenario on the controlled time axis."""
-    sc = load_scenario(scenario)
-    cs = tr["control_start"]
-    sel = (tr["t"] >= cs - 1e-9) & (tr["t"] <= cs + span + 1e-9)
-    t = tr["t"][sel] - cs
-    refs = build.References.of(sc)
-    r1 = np.array([refs.at(0, x)[0] for x in t])
-    r2 = np.array([refs.at(1, x)[0] for x in t])
-    return compute_metrics(t, tr["x1"][sel], tr["x2"][sel], r1, r2, tr["w1"][sel],
-                           tr["w2"][sel])
-
-
-def offline_metrics(scenario: str, duration: float) -> dict[str, Any]:
-    sc = load_scenario(scenario).model_copy(update={"duration_s": duration,
-                                                    "delay_samples": 1})
-    return simulate(sc).metrics
+trace_metrics = rigproc.trace_metrics
+offline_metrics = rigproc.offline_metrics
 
 
 def rrd_verify(path: Path) -> subprocess.CompletedProcess:
@@ -340,7 +323,7 @@ def test_up_paper_set1_reaches_its_references(set1_run: tuple[UpRun, list[str]])
           f"{off['dT2_final_error_K']:.4f} K), rise {hil['dT1_rise_time_s']:.2f} s (offline "
           f"{off['dT1_rise_time_s']:.2f} s), dT2 dev {1e3 * hil['dT2_max_dev_K']:.1f} mK; "
           f"{load_report(r.run_dir)}")
-    assert t[-1] >= 80.0, f"emulator stopped early; {r.why()}"
+    assert t[-1] >= 80.0 - rigproc.TRACE_END_SLACK_S, f"emulator stopped early; {r.why()}"
     assert np.all(tr["mode"][window] == PlantMode.RUNNING), r.why()
     assert off["dT1_final_error_K"] < 0.1 and off["dT2_final_error_K"] < 0.1
     assert not hil["diverged"], r.why()
@@ -781,7 +764,7 @@ def check_controlled(run: DaemonRun, label: str) -> dict[str, Any]:
     m = trace_metrics(tr, "paper-set1", SPAN5)
     why = f"{label}: {m}; {run.load}"
     assert run.ctl["state"] == "SAFE", why
-    assert t[-1] >= SPAN5, f"emulator stopped early; {why}"
+    assert t[-1] >= SPAN5 - rigproc.TRACE_END_SLACK_S, f"emulator stopped early; {why}"
     assert np.all(tr["mode"][window] == PlantMode.RUNNING) and run.emu["interlocks"] == 0, why
     assert not m["diverged"], why
     # The bounds of test_rig_vcan.py's closed loop (offline at 60 s: 0.03 K / 2 mK; on the
