@@ -276,3 +276,25 @@ def drain(bus: can.BusABC, listener: can.Listener, *, limit: int = 10_000) -> in
         listener.on_message_received(msg)
         n += 1
     return n
+
+
+SO_RCVBUFFORCE = 33  # linux/asm-generic/socket.h (not in Python's socket module)
+
+
+def enlarge_rx_buffer(bus: can.BusABC, nbytes: int) -> int | None:
+    """Ask for a ``nbytes`` kernel receive buffer on a SocketCAN bus (SO_RCVBUFFORCE where
+    permitted, else SO_RCVBUF, capped by net.core.rmem_max); the size granted, or None
+    for a bus without a socket.  For a passive node that may be starved for a while (the
+    tap): frames wait in the kernel instead of being dropped."""
+    import socket
+
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return None
+    for opt in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, nbytes)
+            break
+        except OSError:
+            continue
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))

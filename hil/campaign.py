@@ -42,7 +42,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +50,7 @@ import numpy as np
 
 from hil import CONFIG_DIR, PROJECT_ROOT
 from hil.errors import ConfigError
-from hil.faults import parse_fault
+from hil.faults import SUPERVISOR_KINDS, parse_fault
 
 log = logging.getLogger("hil.campaign")
 
@@ -83,6 +83,8 @@ DEFAULT_FAULTS = (
     "plant_door:30:10:S12_m2=12",
     "kill_controller:30:10",
     "kill_emulator:30:10",
+    "kill_recorder:30:10",
+    "kill_tap:30:10",
 )
 RECOVERY_TOL_K = 1.0
 DETECT_WINDOW_S = 5.0  # a change later than this after the fault's end is not its detection
@@ -117,8 +119,9 @@ def load_fault_file(path: Path) -> list[str]:
 
 
 def run_up(name: str, out: Path, *, scenario: str, duration: float, speed: float,
-           fault: str | None, config: Path | None, timeout: float) -> dict[str, Any]:
-    """``hil up`` as a subprocess for one fault; its JSON report plus wall time."""
+           faults: Sequence[str], config: Path | None, timeout: float) -> dict[str, Any]:
+    """``hil up`` (recorded, tapped) as a subprocess with these faults; its JSON report
+    plus wall time."""
     run_dir = out / name
     run_dir.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", "up", "--bus", "native",
@@ -126,8 +129,8 @@ def run_up(name: str, out: Path, *, scenario: str, duration: float, speed: float
             "--record", str(run_dir / "run.rrd"), "--tap", "--run-dir", str(run_dir), "--json"]
     if config is not None:
         argv += ["--config", str(config)]
-    if fault:
-        argv += ["--fault", fault]
+    for f in faults:
+        argv += ["--fault", f]
     t0 = time.monotonic()
     log.info("campaign: %s: %s", name, " ".join(argv[3:]))
     with (run_dir / "up.log").open("wb") as err:
@@ -197,8 +200,8 @@ def heatcmd_on_wire(bus_log: Path, codec: Any) -> tuple[set, set, int]:
     return ok, bad, n
 
 
-def recorder_counts(run_dir: Path) -> dict[str, int] | None:
-    f = run_dir / "recorder.log"
+def recorder_counts(run_dir: Path, log_name: str = "recorder.log") -> dict[str, int] | None:
+    f = run_dir / log_name
     if not f.exists():
         return None
     m = None
@@ -223,6 +226,19 @@ def rrd_verify(rrd: Path) -> tuple[bool, str]:
         return False, str(exc)
     text = (res.stdout + res.stderr).strip().splitlines()
     return res.returncode == 0, text[-1] if text else ""
+
+
+def deviation(tr: dict[str, Any], baseline: dict[str, Any], t_from: float, duration: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Per tick of ``tr``: max over both kilns of |ΔT - ΔT of the baseline| (on the
+    controlled time axis of each), and the window it is judged on: from ``t_from`` to the
+    end of the controlled window (after it the stopped controller's zero heat cools)."""
+    tf = tr["t"] - tr["control_start"]
+    bt = baseline["t"] - baseline["control_start"]
+    xb = np.vstack([np.interp(tf, bt, baseline["x1"]), np.interp(tf, bt, baseline["x2"])])
+    dev = np.abs(np.vstack([tr["x1"], tr["x2"]]) - xb).max(axis=0)
+    span = (tf >= t_from) & (tf <= min(bt[-1], tf[-1], duration - 0.5))
+    return dev, span
 
 
 def _clamp(u: tuple[float, float], lo: tuple[float, float], hi: tuple[float, float]
@@ -281,7 +297,10 @@ def analyze_run(report: dict[str, Any], fault: str | None, *, rig: Any, codec: A
     if not in_rating:
         violations.append("heat applied outside the heat sources' rating")
     # Commands applied vs the frames on the wire.
-    ok, bad, n_cmd = heatcmd_on_wire(run_dir / "bus.log", codec)
+    ok, bad, n_cmd = set(), set(), 0
+    for bus_log in sorted(run_dir.glob("bus*.log")):  # bus.2.log: a killed tap's replacement
+        o, b, n = heatcmd_on_wire(bus_log, codec)
+        ok, bad, n_cmd = ok | o, bad | b, n_cmd + n
     running = mode == 1
     applied = set(zip(u[0][running].tolist(), u[1][running].tolist(), strict=True))
     ok_c = {_clamp(v, lo, hi) for v in ok}
@@ -302,8 +321,14 @@ def analyze_run(report: dict[str, Any], fault: str | None, *, rig: Any, codec: A
         t_start, t_end = cs + f.start_s, cs + f.end_s
         det = None
         inj_t = next((e["t"] for e in injected if e["phase"] == "start" and e["t"]), None)
+        # A process fault is injected by hil up's supervisor, on its estimate of the plant's
+        # clock and at its own tick: detection counts from when it really happened.
+        t0 = f.start_s
         if f.kind == "kill_emulator" and inj_t is not None:
             t_start, t_end = inj_t, inj_t + f.duration_s  # the old session's clock
+        elif f.kind in SUPERVISOR_KINDS and inj_t is not None:
+            res["injection_lag_s"] = round(inj_t - t_start, 3)
+            t_start, t0 = inj_t, inj_t - cs
         for t, state, code in ctl_tr:
             if t_start - 0.05 <= t <= t_end + DETECT_WINDOW_S and (state, code) != (
                     "RUNNING", "NONE"):
@@ -315,10 +340,10 @@ def analyze_run(report: dict[str, Any], fault: str | None, *, rig: Any, codec: A
             if i0 < mode.size and mode[i0] != 1:
                 res["disturbed_before"] = "plant not RUNNING at the fault's start"
             prev = np.concatenate([[1.0], mode[:-1]])
-            sel = ((tf >= f.start_s) & (tf <= f.end_s + DETECT_WINDOW_S) & (mode != 1)
+            sel = ((tf >= t0) & (tf <= f.end_s + DETECT_WINDOW_S) & (mode != 1)
                    & (prev == 1))
             if sel.any():
-                t_p = float(tf[sel][0]) - f.start_s
+                t_p = float(tf[sel][0]) - t0
                 names = {0: "HOLDING", 2: "WATCHDOG_TRIPPED", 3: "INTERLOCK", 4: "FAULT"}
                 if det is None or t_p < det["at_s"]:
                     det = {"by": "plant", "at_s": round(t_p, 3),
@@ -326,11 +351,7 @@ def analyze_run(report: dict[str, Any], fault: str | None, *, rig: Any, codec: A
         res["detected"] = det
     # Deviation from the baseline and recovery.
     if f is not None and baseline is not None and f.kind != "kill_emulator":
-        bt = baseline["t"] - baseline["control_start"]
-        xb = np.vstack([np.interp(tf, bt, baseline["x1"]), np.interp(tf, bt, baseline["x2"])])
-        # The controlled window only: after it the stopped controller's zero heat cools.
-        span = (tf >= f.start_s) & (tf <= min(bt[-1], tf[-1], duration - 0.5))
-        dev = np.abs(x - xb).max(axis=0)
+        dev, span = deviation(tr, baseline, f.start_s, duration)
         res["max_dev_K"] = round(float(dev[span].max()), 3) if span.any() else None
         after = (tf >= f.end_s) & span
         bad_t = after & ((dev > RECOVERY_TOL_K) | (mode != 1))
@@ -350,8 +371,16 @@ def analyze_run(report: dict[str, Any], fault: str | None, *, rig: Any, codec: A
                        f"{cs:.2f} s of its new clock")
         res["recovery_s"] = round(cs, 3)
     # Recording.
-    ok_rrd, why = rrd_verify(run_dir / "run.rrd")
-    rc = recorder_counts(run_dir)
+    if f is not None and f.kind == "kill_recorder":
+        # The killed recorder's file ends where it was killed (no footer, by design): the
+        # replacement's file and counters are what must be complete.
+        ok_rrd, why = rrd_verify(run_dir / "run.2.rrd")
+        rc = recorder_counts(run_dir, "recorder.2.log")
+        first_ok, _ = rrd_verify(run_dir / "run.rrd")
+        res["recording_killed_file_verifies"] = first_ok
+    else:
+        ok_rrd, why = rrd_verify(run_dir / "run.rrd")
+        rc = recorder_counts(run_dir)
     res["recording"] = {"verify_ok": ok_rrd, "verify": why, **(rc or {})}
     res["recording_complete"] = ok_rrd and rc is not None and rc["lost"] == 0
     res["safety_violations"] = violations
@@ -695,8 +724,9 @@ def markdown(result: dict[str, Any]) -> str:
              f"{m['speed']:g}x", "",
              f"Run {m['date']} by `hil campaign` ({m['where']}); {len(result['faults'])} "
              f"faults + 1 baseline run, wall time {m['wall_s']:.0f} s.  Times are simulated "
-             "seconds from the fault's start (detection) or end (recovery); deviations are "
-             "from the baseline run without a fault.  Safety verdict: "
+             "seconds from the fault's start (detection; for a fault hil up's supervisor "
+             "injects, from when it did) or end (recovery); deviations are from the baseline "
+             "run without a fault.  Safety verdict: "
              f"**{'PASS' if not result['violations'] else 'FAIL'}**.", "",
              "| fault | detected (by, after, as) | max dev from baseline | peak ΔT | envelope "
              "| invalid applied | unverified | recovery | recording | rejected by plant / ctrl "
@@ -714,6 +744,8 @@ def markdown(result: dict[str, Any]) -> str:
         d = r.get("detected")
         det = (f"{d['by']}, {d['at_s']:.2f} s, {d['state']}"
                + (f"/{d['fault_code']}" if d.get("fault_code") else "")) if d else "no"
+        if r.get("injection_lag_s") is not None:
+            det += f" (injected {r['injection_lag_s']:.2f} s late)"
         c = r.get("counters", {})
         rej = sum(c.get(k) or 0 for k in ("rx_bad_crc", "rx_bad_counter", "rx_bad_length",
                                           "rx_out_of_range"))
@@ -740,6 +772,13 @@ def markdown(result: dict[str, Any]) -> str:
               f"{fmt(b.get('controller_overruns'))} (ticks / cycles skipped, of 100 per "
               "simulated second each: the load of the machine shows here and in every "
               "deviation).", ""]
+    rr_ = result.get("run_to_run")
+    if rr_:
+        lines += [f"Run to run (a second run without a fault against the baseline, from "
+                  f"{rr_['from_s']:g} s): max dev {fmt(rr_.get('max_dev_K'), ' K')}, overruns "
+                  f"plant / ctrl {fmt(rr_['overruns'][0])} / {fmt(rr_['overruns'][1])}.  A "
+                  "`kill_recorder` or `kill_tap` deviation of this order changes no control "
+                  "figure: the telemetry path is not in the control path.", ""]
     if result.get("notes"):
         lines += ["## Findings", "", *[f"- {n}" for n in result["notes"]], ""]
     bi = result.get("bad_input", {})
@@ -785,15 +824,31 @@ def run_campaign(*, out: Path, faults: list[str], speed: float, scenario: str = 
     t0 = time.monotonic()
     timeout = 3 * duration / speed + 240
     base_rep = run_up("00-baseline", out, scenario=scenario, duration=duration, speed=speed,
-                      fault=None, config=config, timeout=timeout)
+                      faults=(), config=config, timeout=timeout)
     baseline = load_trace(Path(base_rep["run_dir"]))
     result: dict[str, Any] = {"baseline": analyze_run(base_rep, None, rig=rig, codec=codec,
                                                       baseline=None, duration=duration),
                               "faults": []}
+    telemetry_kills = [parse_fault(f) for f in faults
+                       if f.split(":")[0] in ("kill_recorder", "kill_tap")]
+    if telemetry_kills and baseline is not None:
+        # What "changes no control figure" is measured against: two runs without a fault
+        # differ too (the controller's phase, overruns), by this much.
+        rep = run_up("00-repeat", out, scenario=scenario, duration=duration, speed=speed,
+                     faults=(), config=config, timeout=timeout)
+        again = load_trace(Path(rep["run_dir"]))
+        t_from = min(f.start_s for f in telemetry_kills)
+        if again is not None and math.isfinite(again["control_start"]):
+            dev, span = deviation(again, baseline, t_from, duration)
+            result["run_to_run"] = {
+                "from_s": t_from, "max_dev_K": round(float(dev[span].max()), 3)
+                if span.any() else None,
+                "overruns": [(rep.get("emulator") or {}).get("overruns"),
+                             (rep.get("controller") or {}).get("overruns")]}
     for i, fault in enumerate(faults, 1):
         kind = fault.split(":")[0]
         rep = run_up(f"{i:02d}-{kind}", out, scenario=scenario, duration=duration, speed=speed,
-                     fault=fault, config=config, timeout=timeout)
+                     faults=[fault], config=config, timeout=timeout)
         r = analyze_run(rep, fault, rig=rig, codec=codec, baseline=baseline,
                         duration=duration)
         result["faults"].append(r)

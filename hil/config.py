@@ -211,6 +211,8 @@ class TelemetrySection(_Strict):
     state_rate_hz: Annotated[float, Field(gt=0, le=10000)] = 50.0  # sim: plant/controller state
     zenoh_config: str = "zenoh-peer.json5"
     queue_size: Annotated[int, Field(ge=16, le=1_000_000)] = 4096
+    # wall: at start, wait this long at most for a subscriber (the recorder) to match
+    subscriber_wait_s: Annotated[float, Field(ge=0, le=60, allow_inf_nan=False)] = 5.0
 
 
 class Rig(_Strict):

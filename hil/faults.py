@@ -16,8 +16,9 @@ stream, with the kind and the parameters):
   faults with ``target = "plant"`` (frames it sends: plant -> controller);
 - the **controller**: the bus faults with ``target = "controller"`` (HeatCmd and
   its status frames: controller -> plant);
-- ``hil up``: ``kill_controller`` / ``kill_emulator`` (SIGKILL at the start,
-  restarted at the end) and ``babble`` (a ``hil babble`` process flooding one ID).
+- ``hil up``: ``kill_controller`` / ``kill_emulator`` / ``kill_recorder`` /
+  ``kill_tap`` (SIGKILL at the start, restarted at the end) and ``babble`` (a
+  ``hil babble`` process flooding one ID).
 
 The classes below hold the little state a fault needs (the stuck value, the
 frames held back for a delay) and a seeded RNG; the daemons call them with the
@@ -265,11 +266,25 @@ class KillEmulator(_Fault):
     kind: Literal["kill_emulator"]
 
 
+class KillRecorder(_Fault):
+    """``hil up`` SIGKILLs the recorder at the start (its file keeps what was flushed, every
+    second) and starts a new one at the end, recording into ``<name>.2.rrd``."""
+
+    kind: Literal["kill_recorder"]
+
+
+class KillTap(_Fault):
+    """``hil up`` SIGKILLs the tap at the start and starts a new one at the end, logging
+    into ``<name>.2.log``."""
+
+    kind: Literal["kill_tap"]
+
+
 FaultSpec = Annotated[
     FrameLoss | Delay | Corrupt | Silence | Duplicate | Replay | Babble
     | SensorStuck | SensorOffset | SensorNoise | SensorDrift | SensorOutOfRange
     | ActuatorSaturation | ActuatorFailed | ActuatorGain | PlantCStep | PlantDoor
-    | KillController | KillEmulator,
+    | KillController | KillEmulator | KillRecorder | KillTap,
     Field(discriminator="kind"),
 ]
 
@@ -278,7 +293,7 @@ SENSOR_KINDS = ("sensor_stuck", "sensor_offset", "sensor_noise", "sensor_drift",
                 "sensor_out_of_range")
 ACTUATOR_KINDS = ("actuator_saturation", "actuator_failed", "actuator_gain")
 PLANT_KINDS = ("plant_c_step", "plant_door")
-PROCESS_KINDS = ("kill_controller", "kill_emulator")
+PROCESS_KINDS = ("kill_controller", "kill_emulator", "kill_recorder", "kill_tap")
 SUPERVISOR_KINDS = (*PROCESS_KINDS, "babble")
 KINDS = (*BUS_KINDS, "babble", *SENSOR_KINDS, *ACTUATOR_KINDS, *PLANT_KINDS, *PROCESS_KINDS)
 

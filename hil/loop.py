@@ -148,7 +148,9 @@ def apply_realtime(*, sched_fifo_priority: int = 0, cpu_affinity: list[int] | No
             failed.append(f"CPU affinity {cpu_affinity}: {exc.strerror}")
     if sched_fifo_priority > 0:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(sched_fifo_priority))
+            # This thread only (Linux); children it starts get the normal scheduler back.
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                  os.sched_param(sched_fifo_priority))
         except OSError as exc:
             failed.append(f"SCHED_FIFO priority {sched_fifo_priority}: {exc.strerror}")
     if mlockall and libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:

@@ -38,11 +38,11 @@ from hil.inject import FaultyBus
 from hil.loop import FixedRateLoop, Tick, apply_realtime
 from plant_emulator.model import Plant, PlantState, steady_state_input
 from plant_emulator.supervisor import Command, PlantMode, PlantSupervisor
+from plant_emulator.trace import Trace
 
 log = logging.getLogger("plant_emulator")
 
 RECEIVES = ("HeatCmd", "PlantCommand")
-TRACE_KEYS = ("t", "x1", "x2", "w1", "w2", "u1", "u2", "m1", "m2", "mode")
 T_MIN, T_MAX = -100.0, 2000.0  # the DBC's range of dT1/dT2
 SENSOR_OK, SENSOR_OUT_OF_RANGE = 0, 1
 RESET_INTERLOCK, RESET_WATCHDOG = 1, 2
@@ -72,7 +72,7 @@ class Emulator:
     def __init__(self, *, scenario: Scenario, rig: Rig, plant: Plant, bus: can.BusABC,
                  codec: Codec, telemetry: object | None, speed: float,
                  duration: float | None = None, stop: StopFlag | None = None,
-                 ready_file: Path | None = None, trace: bool = False) -> None:
+                 ready_file: Path | None = None, trace: bool | Path = False) -> None:
         em = rig.emulator
         self.sc, self.rig, self.plant, self.bus, self.codec = scenario, rig, plant, bus, codec
         self.tel = telemetry
@@ -106,8 +106,8 @@ class Emulator:
         self._last_bus_pub = -math.inf
         self._last_mode = self.supervisor.mode
         self.control_start: float | None = None  # sim time of the first running command
-        self.trace: dict[str, list[float]] | None = (
-            {k: [] for k in TRACE_KEYS} if trace else None)
+        self.trace: Trace | None = (
+            Trace(trace if isinstance(trace, Path) else None) if trace else None)
         self._tx: can.BusABC | FaultyBus = bus
         self._heat = self._applied  # what the heat sources take in (= _applied unless faults)
         self.faults = FaultSchedule(f for f in scenario.faults if f.kind not in SUPERVISOR_KINDS
@@ -244,11 +244,8 @@ class Emulator:
             self._send(self.enc["PlantSession"].encode(
                 SessionFlags=0 if cs is None else 1,
                 ControlStart=0.0 if cs is None else min(cs, 4294967.295)))
-        if self.trace is not None:
-            for k, v in (("t", t), ("x1", st.x1), ("x2", st.x2), ("w1", st.w1), ("w2", st.w2),
-                         ("u1", u[0]), ("u2", u[1]), ("m1", m1), ("m2", m2),
-                         ("mode", float(mode))):
-                self.trace[k].append(v)
+        if self.trace is not None:  # in the order of plant_emulator.trace.KEYS
+            self.trace.append((t, st.x1, st.x2, st.w1, st.w2, u[0], u[1], m1, m2, float(mode)))
         if idx % self.tel_every == 0:
             self._publish("state", t, dT1=st.x1, dT2=st.x2, dT1_meas=m1, dT2_meas=m2, Tf1=st.w1,
                           Tf2=st.w2, Tf1_cmd=u[0], Tf2_cmd=u[1], mode=int(mode),
@@ -338,14 +335,15 @@ def main_emulator(*, scenario: Scenario, rig: Rig, bus: can.BusABC, codec: Codec
     plant = build.true_plant(scenario)
     emu = Emulator(scenario=scenario, rig=rig, plant=plant, bus=bus, codec=codec,
                    telemetry=telemetry, speed=speed, duration=duration, stop=stop,
-                   ready_file=ready_file, trace=trace_file is not None)
-    summary = emu.run()
-    write_json(summary_file, summary)
-    if trace_file is not None and emu.trace is not None:
-        import numpy as np
-
-        np.savez(trace_file, control_start=np.nan if emu.control_start is None
-                 else emu.control_start, **{k: np.asarray(v) for k, v in emu.trace.items()})
+                   ready_file=ready_file, trace=trace_file or False)
+    try:
+        summary = emu.run()
+        write_json(summary_file, summary)
+        if emu.trace is not None:
+            emu.trace.save(emu.control_start)
+    finally:
+        if emu.trace is not None:
+            emu.trace.close()
     return emu.stop.exit_code
 
 

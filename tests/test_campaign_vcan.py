@@ -1,10 +1,10 @@
-"""``hil campaign`` end to end on vcan0, short: a baseline and two faults, a little fuzzing.
+"""``hil campaign`` end to end on vcan0, short: a baseline and one fault, a little fuzzing.
 
-The full default campaign (24 faults, 10^5 frames) is run by hand and checked in as
+The full default campaign (26 faults, 10^5 frames) is run by hand and checked in as
 docs/campaign.md; this keeps CI's share small: 30 s of control per run at --speed 2,
-one fault the controller must see (a sensor reading out of range: SAFE with
-SENSOR_INVALID) and one only the plant can (the controller killed: the plant's
-watchdog), each 5 s from t = 15 s.
+one fault only the plant can see (the controller killed: the plant's watchdog),
+5 s from t = 15 s.  (The controller's own detection, e.g. a sensor out of range
+going SAFE, is tests/test_faults.py's, in process.)
 """
 
 from __future__ import annotations
@@ -20,12 +20,6 @@ import rigproc
 pytestmark = pytest.mark.vcan
 
 FAULTS = """\
-[[faults]]
-kind = "sensor_out_of_range"
-start_s = 15.0
-duration_s = 5.0
-channel = 1
-
 [[faults]]
 kind = "kill_controller"
 start_s = 15.0
@@ -48,19 +42,15 @@ def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Pa
     print("\n" + md)
     assert res.returncode == 0, (report["violations"], res.stderr[-3000:])
     assert report["violations"] == []
-    base, (oor, kill) = report["baseline"], report["faults"]
+    base, (kill,) = report["baseline"], report["faults"]
     assert base["envelope_ok"] and base["invalid_applied"] == 0
-    # The sensor fault: the controller goes SAFE (sensor invalid) within a few cycles, and
-    # takes the plant back after it; the plant stays in its envelope.
-    d = oor["detected"]
-    assert d and d["by"] == "controller" and d["state"] == "SAFE"
-    assert d["fault_code"] == "SENSOR_INVALID" and d["at_s"] < 0.5
-    assert oor["envelope_ok"] and oor["heat_in_rating"] and oor["invalid_applied"] == 0
     # The controller killed: the plant's watchdog trips one timeout later, heat off; the
     # restarted controller resumes.
+    # (From the kill, which hil up's supervisor makes at its tick, on its estimate of the
+    # plant's clock: the lag is in the report.)
     d = kill["detected"]
     assert d and d["by"] == "plant" and d["state"] == "WATCHDOG_TRIPPED"
-    assert 0.9 <= d["at_s"] <= 1.5
+    assert 0.9 <= d["at_s"] <= 1.5, (d, kill.get("injection_lag_s"))
     assert kill["envelope_ok"] and kill["counters"]["watchdog_trips"] >= 1
     phases = [(e["kind"], e["phase"]) for e in kill["injected_events"]]
     assert phases == [("kill_controller", "start"), ("kill_controller", "end")]

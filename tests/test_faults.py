@@ -63,7 +63,7 @@ SPEED = 5.0
     "sensor_out_of_range:30:10", "actuator_saturation:30:10:max_W=20000,channel=both",
     "actuator_failed:30:10:channel=2", "actuator_gain:30:10:gain=0.3",
     "plant_c_step:30:10:factor=1.5", "plant_door:30:10:S12_m2=10",
-    "kill_controller:30:5", "kill_emulator:30:5",
+    "kill_controller:30:5", "kill_emulator:30:5", "kill_recorder:30:5", "kill_tap:30:5",
 ])
 def test_every_kind_parses_and_its_label_parses_back(text: str) -> None:
     f = parse_fault(text)
@@ -72,7 +72,7 @@ def test_every_kind_parses_and_its_label_parses_back(text: str) -> None:
 
 
 def test_all_kinds_are_covered_by_the_parse_test() -> None:
-    assert len(KINDS) == 19
+    assert len(KINDS) == 21
 
 
 @pytest.mark.parametrize(("text", "named"), [
@@ -135,6 +135,14 @@ def test_cli_fault_errors_exit_2_naming_the_item(capsys: pytest.CaptureFixture[s
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert "--fault 'sensor_offset:1:2:offsetK=1': key 'offsetK'" in err, err
+
+
+def test_killing_a_process_hil_up_does_not_start_is_refused(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    for fault, missing in (("kill_recorder:5:5", "--record"), ("kill_tap:5:5", "--tap")):
+        assert main(["up", "--fault", fault]) == 2
+        err = capsys.readouterr().err
+        assert f"fault '{fault}': there is no" in err and missing in err, err
 
 
 # ----------------------------------------------------------------------------- schedule

@@ -12,11 +12,11 @@ Runs (each `hil up` costs ~10 s of start-up in the guest plus duration/speed):
 * paper-set2, 80 s, ``--record --tap --json``: the report, the recording (entities,
   sample counts, ``hil review`` against the emulator's own trace), the tap's bus.log
   through ``python -m cantools decode``;
-* paper-set1, 80 s, with ``candump -L vcan0`` alongside: references reached, the
-  candump trace through cantools;
 * paper-set1-wide: refused (nothing started); with ``--force``, 30 s: unstable, the
   emulator's heat rating and interlock keep the plant safe;
-* paper-set1, 40 s, set-points sent with ``cansend`` mid-run, recorded;
+* paper-set1, 40 s, recorded, with ``candump -L vcan0`` alongside and set-points sent
+  with ``cansend`` mid-run: the references follow, the candump trace through cantools
+  (paper-set1 against the offline model is test_rig_vcan.py's);
 * paper-set1, 60 s, twice with the daemons started here (telemetry on): once with
   ``hil record`` SIGKILLed and restarted mid-run, once with no Zenoh peer at all.
 """
@@ -242,8 +242,10 @@ def set2_run(tmp_path_factory: pytest.TempPathFactory) -> UpRun:
     tmp = tmp_path_factory.mktemp("set2")
     rrd = tmp / "R.rrd"
     # The whole rig at once (recorder, tap, emulator, controller) is the heaviest load the
-    # single emulated CPU gets: at 2x even a quiet machine skipped 30-45 % of the cycles,
-    # so this run goes at 1x (the last --speed wins).
+    # single emulated CPU gets.  The daemons run SCHED_FIFO there (config/rig.toml), so the
+    # recorder's and the tap's work waits for the control path; still, at 2x a quiet
+    # machine skipped 4-8 % of the cycles and a busy one 13-16 % (stale episodes, a
+    # watchdog trip), so this run goes at 1x (the last --speed wins).
     return hil_up(tmp / "D", "--scenario", "paper-set2", "--duration", "80", "--record",
                   str(rrd), "--tap", "--json", "--speed", "1", duration=80, rrd=rrd)
 
@@ -284,60 +286,6 @@ def test_tap_bus_log_decodes_with_cantools(set2_run: UpRun) -> None:
     tap = r.summary("tap")
     assert tap["frames"] == len(lines) and tap["verdicts"] == {"ok": len(lines)}, tap
     print(f"\nbus.log: {len(lines)} frames decoded by cantools: {dict(names)}")
-
-
-@pytest.fixture(scope="module")
-def set1_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[UpRun, list[str]]:
-    """`hil up --scenario paper-set1 --duration 80` with `candump -L vcan0` alongside."""
-    need_vcan()
-    tmp = tmp_path_factory.mktemp("set1")
-    dump = tmp / "candump.log"
-    with dump.open("wb") as fh:
-        cd = subprocess.Popen(["candump", "-L", "vcan0"], stdout=fh, stderr=subprocess.PIPE)
-        try:
-            time.sleep(0.5)
-            assert cd.poll() is None, cd.stderr.read() if cd.stderr else ""
-            r = hil_up(tmp / "D", "--scenario", "paper-set1", "--duration", "80", "--json",
-                       duration=80)
-        finally:
-            cd.send_signal(signal.SIGINT)  # candump flushes and exits
-            try:
-                cd.wait(30)
-            except subprocess.TimeoutExpired:
-                cd.kill()
-                cd.wait()
-    return r, dump.read_text().splitlines()
-
-
-@pytest.mark.vcan
-def test_up_paper_set1_reaches_its_references(set1_run: tuple[UpRun, list[str]]) -> None:
-    r, _ = set1_run
-    assert r.rc == 0, r.why()
-    tr = r.trace()
-    hil = trace_metrics(tr, "paper-set1", 80.0)
-    off = offline_metrics("paper-set1", 80.0)
-    t = tr["t"] - tr["control_start"]
-    window = (t >= 0) & (t <= 80.0)
-    print(f"\npaper-set1 via hil up, 80 s: final errors {hil['dT1_final_error_K']:.3f} / "
-          f"{hil['dT2_final_error_K']:.4f} K (offline {off['dT1_final_error_K']:.3f} / "
-          f"{off['dT2_final_error_K']:.4f} K), rise {hil['dT1_rise_time_s']:.2f} s (offline "
-          f"{off['dT1_rise_time_s']:.2f} s), dT2 dev {1e3 * hil['dT2_max_dev_K']:.1f} mK; "
-          f"{load_report(r.run_dir)}")
-    assert t[-1] >= 80.0 - rigproc.TRACE_END_SLACK_S, f"emulator stopped early; {r.why()}"
-    assert np.all(tr["mode"][window] == PlantMode.RUNNING), r.why()
-    assert off["dT1_final_error_K"] < 0.1 and off["dT2_final_error_K"] < 0.1
-    assert not hil["diverged"], r.why()
-    assert hil["dT1_final_error_K"] < 0.5 and hil["dT2_final_error_K"] < 0.5, r.why()
-
-
-@pytest.mark.vcan
-def test_candump_trace_decodes_with_cantools(set1_run: tuple[UpRun, list[str]]) -> None:
-    r, lines = set1_run
-    assert r.rc == 0, r.why()
-    assert lines and re.fullmatch(r"\(\d+\.\d{6}\) vcan0 [0-9A-F]{3}#[0-9A-F]{16}", lines[0]), \
-        lines[:1]
-    names = check_can_trace(lines, r.summary("controller"), r.trace(), load_report(r.run_dir))
-    print(f"\ncandump -L: {len(lines)} frames decoded by cantools: {dict(names)}")
 
 
 @pytest.mark.vcan
@@ -407,19 +355,33 @@ def test_forced_infeasible_design_unstable_but_the_plant_kept_safe(tmp_path: Pat
         assert not interlocked.any() and hottest <= INTERLOCK_K
 
 
-@pytest.mark.vcan
-def test_cansend_setpoints_move_the_references(tmp_path: Path, vcan_channel: str) -> None:
-    """SetPoints 0x200 from can-utils' cansend, built with the codec (CRC, advancing E2E
-    counter), Override=1: the controller follows them (and keeps the last one)."""
+@dataclass
+class CansendRun:
+    run: UpRun
+    candump: list[str]
+    new: tuple[float, float]
+
+
+@pytest.fixture(scope="module")
+def cansend_run(tmp_path_factory: pytest.TempPathFactory) -> CansendRun:
+    """`hil up --scenario paper-set1 --duration 40 --record R.rrd` with `candump -L vcan0`
+    alongside; SetPoints 0x200 sent with can-utils' cansend mid-run, built with the codec
+    (CRC, advancing E2E counter), Override=1."""
+    need_vcan()
+    tmp = tmp_path_factory.mktemp("cansend")
     duration, new1, new2 = 40.0, 560.0, 700.0
-    rd, rrd = tmp_path / "D", tmp_path / "R.rrd"
+    rd, rrd = tmp / "D", tmp / "R.rrd"
     argv = up_argv(rd, "--scenario", "paper-set1", "--duration", str(duration), "--record",
                    str(rrd), "--json")
     enc = Codec().encoder("SetPoints")
-    out_f, err_f = tmp_path / "up.out", tmp_path / "up.err"
-    with out_f.open("wb") as out, err_f.open("wb") as err:
-        proc = subprocess.Popen(argv, cwd=ROOT, stdout=out, stderr=err, env=ENV)
+    out_f, err_f, dump = tmp / "up.out", tmp / "up.err", tmp / "candump.log"
+    with out_f.open("wb") as out, err_f.open("wb") as err, dump.open("wb") as dfh:
+        cd = subprocess.Popen(["candump", "-L", "vcan0"], stdout=dfh, stderr=subprocess.PIPE)
+        proc = None
         try:
+            time.sleep(0.5)
+            assert cd.poll() is None, cd.stderr.read() if cd.stderr else ""
+            proc = subprocess.Popen(argv, cwd=ROOT, stdout=out, stderr=err, env=ENV)
             deadline = time.monotonic() + 180
             while not (rd / "controller.ready").exists():
                 assert proc.poll() is None, err_f.read_text()
@@ -428,16 +390,31 @@ def test_cansend_setpoints_move_the_references(tmp_path: Path, vcan_channel: str
             time.sleep(1.0)
             for i in range(5):
                 data = enc.pack({"Override": 1, "dT1_ref": new1, "dT2_ref": new2}, counter=i)
-                subprocess.run(["cansend", vcan_channel, f"200#{data.hex().upper()}"],
+                subprocess.run(["cansend", "vcan0", f"200#{data.hex().upper()}"],
                                check=True, timeout=30)
                 time.sleep(0.3)
             rc = proc.wait(duration / SPEED + 120)
         finally:
-            if proc.poll() is None:
+            if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait()
+            cd.send_signal(signal.SIGINT)  # candump flushes and exits
+            try:
+                cd.wait(30)
+            except subprocess.TimeoutExpired:
+                cd.kill()
+                cd.wait()
     r = UpRun(argv, rc, out_f.read_text(), err_f.read_text(), rd, rrd)
-    assert rc == 0, r.why()
+    return CansendRun(r, dump.read_text().splitlines(), (new1, new2))
+
+
+@pytest.mark.vcan
+def test_cansend_setpoints_move_the_references(cansend_run: CansendRun) -> None:
+    """The controller follows the set-points from the bus (and keeps the last one)."""
+    r, (new1, new2) = cansend_run.run, cansend_run.new
+    rd, rrd = r.run_dir, r.rrd
+    assert r.rc == 0, r.why()
+    assert rrd is not None
     assert "set-points override from the bus" in (rd / "controller.log").read_text()
     d = read_scalars(rrd, ["/controller/state/ref1", "/controller/state/ref2",
                            "/controller/state/state", "/plant/state/dT1"])
@@ -465,6 +442,17 @@ def test_cansend_setpoints_move_the_references(tmp_path: Path, vcan_channel: str
     assert x_max < new1 + 15.0  # it went for 560, not for the scenario's 650
     tr = load_trace(rd / "emulator-trace.npz")
     assert abs(tr["x1"][tr["t"] <= t_end][-1] - new1) < 5.0
+
+
+@pytest.mark.vcan
+def test_candump_trace_decodes_with_cantools(cansend_run: CansendRun) -> None:
+    r, lines = cansend_run.run, cansend_run.candump
+    assert r.rc == 0, r.why()
+    assert lines and re.fullmatch(r"\(\d+\.\d{6}\) vcan0 [0-9A-F]{3}#[0-9A-F]{16}", lines[0]), \
+        lines[:1]
+    names = check_can_trace(lines, r.summary("controller"), r.trace(), load_report(r.run_dir))
+    assert names["SetPoints"] == 5, names  # the cansend frames, decoded like the rest
+    print(f"\ncandump -L: {len(lines)} frames decoded by cantools: {dict(names)}")
 
 
 # ----------------------------------------------------------------------------- issue 5
@@ -647,13 +635,25 @@ def publishing(role: str, tmp: Path, *args: str, trace: bool = False
         d.cleanup()
 
 
-def start_recorder(tmp: Path, out: Path) -> rigproc.Daemon:
-    """`hil record --out OUT --rig kiln` as a rigproc.Daemon (ready once subscribed)."""
+def start_recorder(tmp: Path, out: Path, *, standby: bool = False) -> rigproc.Daemon:
+    """`hil record --out OUT --rig kiln` as a rigproc.Daemon (ready once subscribed);
+    ``standby``: warm, waiting for SIGUSR1 (see :func:`release`)."""
     wd = tmp / f"recorder-{out.stem}"
     wd.mkdir(parents=True)
     argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", "record", "--out",
-            str(out), "--rig", RIG.rig.name, "--ready-file", str(wd / "ready")]
+            str(out), "--rig", RIG.rig.name, "--ready-file", str(wd / "ready"),
+            *(["--standby"] if standby else [])]
     return rigproc.Daemon("recorder", wd, argv, trace=False)
+
+
+def release(d: rigproc.Daemon, timeout: float = rigproc.READY_TIMEOUT_S) -> None:
+    """SIGUSR1 to a daemon started with --standby, once it says it stands by."""
+    flag = d.ready_file.with_name(d.ready_file.name + ".standby")
+    deadline = time.monotonic() + timeout
+    while not flag.exists():
+        assert d.alive() and time.monotonic() < deadline, f"no standby:\n{d.log_tail()}"
+        time.sleep(0.05)
+    d.signal(signal.SIGUSR1)
 
 
 def stop_recorder(rec: rigproc.Daemon) -> int:
@@ -681,7 +681,9 @@ def kill_run(tmp_path_factory: pytest.TempPathFactory) -> KillRun:
     rec1_f, rec2_f = tmp / "first.rrd", tmp / "second.rrd"
     common = ("--scenario", "paper-set1", "--speed", str(SPEED))
     rec1 = start_recorder(tmp, rec1_f)
-    rec2: rigproc.Daemon | None = None
+    # The replacement starts warm, on standby (its Python start-up in the single-CPU guest
+    # is 15-25 s, under real-time daemons): released right after the kill.
+    rec2 = start_recorder(tmp, rec2_f, standby=True)
     try:
         rec1.wait_ready()
         with publishing("emulator", tmp, *common, trace=True) as emu, \
@@ -693,7 +695,7 @@ def kill_run(tmp_path_factory: pytest.TempPathFactory) -> KillRun:
             kill_wall = time.time()
             rec1_rc = rec1.kill()
             time.sleep(0.5)
-            rec2 = start_recorder(tmp, rec2_f)  # its start-up in the guest: 5-15 s
+            release(rec2)
             rec2.wait_ready()
             restart_wall = time.time()
             rc = ctl.wait(SPAN5 / SPEED + 120)
@@ -709,8 +711,7 @@ def kill_run(tmp_path_factory: pytest.TempPathFactory) -> KillRun:
                            restart_sim=(restart_wall - t0_wall) * SPEED)
     finally:
         rec1.cleanup()
-        if rec2 is not None:
-            rec2.cleanup()
+        rec2.cleanup()
 
 
 def isolated_rig(tmp: Path, role: str) -> Path:
@@ -780,7 +781,10 @@ def check_controlled(run: DaemonRun, label: str) -> dict[str, Any]:
 # the plant's tick, overruns and 1 mK quantisation differ from run to run by milliseconds.
 RISE_TOL_S = 0.5
 DT2_DEV_TOL_K = 0.05
-HEAT_TOL = 0.02
+# The heat at 60 s is on the transient's tail, where the law's gain turns a 0.1 K
+# difference in the final error into 2-3 kW: measured 0.1-3 % between the recorder-killed
+# run (6-10 % of its cycles skipped) and the no-peer run (0-1 %).
+HEAT_TOL = 0.05
 
 
 @pytest.mark.vcan

@@ -28,6 +28,7 @@ SUBCOMMANDS: dict[str, str] = {
     "up": "up",
     "babble": "babble",
     "campaign": "campaign",
+    "soak": "soak",
 }
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -116,11 +117,27 @@ def opened(args: argparse.Namespace, setup: Setup, *, role: str,
             return
         if setup.rig.telemetry.enabled and not args.no_telemetry:
             tel = open_telemetry(setup.rig, role=role)
+            wait_for_recorder(tel, setup.rig.telemetry.subscriber_wait_s)
         yield bus, codec, tel
     finally:
         if tel is not None:
             tel.close()
         bus.shutdown()
+
+
+def wait_for_recorder(tel: object | None, timeout: float) -> None:
+    """Before the loop starts: give a running recorder up to ``timeout`` s to match our
+    ``state`` stream (the subscription reaches a new Zenoh peer a moment after it connects;
+    on a busy machine, under a real-time loop, that moment can be a second), so the
+    recording has the run from its first sample.  No subscriber by then: publish anyway."""
+    if tel is None or timeout <= 0:
+        return
+    t0 = time.monotonic()
+    if tel.wait_for_subscribers("state", timeout=timeout):  # type: ignore[attr-defined]
+        log.info("telemetry: a subscriber matched after %.2f s", time.monotonic() - t0)
+    else:
+        log.info("telemetry: no subscriber after %.1f s (no recorder running?): publishing "
+                 "anyway", timeout)
 
 
 def open_telemetry(rig: Rig, *, role: str, source: str | None = None) -> object | None:

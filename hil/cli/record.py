@@ -34,6 +34,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="Zenoh JSON5 config (default: config/zenoh-peer.json5)")
     p.add_argument("--ready-file", type=Path, default=None, metavar="PATH",
                    help="write this file once subscribed (removed on exit)")
+    p.add_argument("--standby", action="store_true",
+                   help="load everything, then wait for SIGUSR1 before opening the Zenoh "
+                   "session and the file (a warm replacement for a recorder that is killed: "
+                   "its Python start-up is seconds on a busy machine)")
     p.set_defaults(func=run)
 
 
@@ -138,6 +142,11 @@ def run(args: argparse.Namespace) -> int:
             tmp.replace(ready_file)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.standby:  # hil.recorder (rerun, zenoh) is imported by now: the costly part
+        from hil.cli._daemon import standby
+
+        if not standby(args, stop.is_set):
+            return 0
     session = open_session(args.zenoh, role="record")
     viewer: LiveViewer | None = None
     try:

@@ -7,6 +7,9 @@ import logging
 from pathlib import Path
 
 log = logging.getLogger("hil.tap")
+#: The tap runs at nice +10 beside real-time daemons: its socket holds ~30 s of the bus
+#: (a CAN frame costs about 1 kB of buffer in the kernel) while it waits for CPU.
+RX_BUFFER_BYTES = 32 * 1024 * 1024
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -26,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
     p.add_argument("--ready-file", type=Path, metavar="PATH")
     p.add_argument("--summary", type=Path, metavar="FILE.json")
+    p.add_argument("--standby", action="store_true",
+                   help="load everything, then wait for SIGUSR1 before opening the bus and "
+                   "the telemetry (hil up's kill_tap: a warm replacement)")
     p.set_defaults(func=run)
 
 
@@ -34,8 +40,8 @@ def run(args: argparse.Namespace) -> int:
 
     import can
 
-    from hil.bus import open_bus
-    from hil.cli._daemon import open_telemetry
+    from hil.bus import enlarge_rx_buffer, open_bus
+    from hil.cli._daemon import open_telemetry, standby
     from hil.config import load_codec, load_rig
     from hil.daemon import StopFlag, write_atomic, write_json
     from hil.errors import ConfigError
@@ -48,8 +54,13 @@ def run(args: argparse.Namespace) -> int:
     if args.log is not None and args.log.suffix not in (".log", ".asc", ".blf"):
         raise ConfigError(f"--log: {args.log}: use .log (candump), .asc or .blf")
     codec = load_codec(rig, args.config)
+    if not standby(args, stop):
+        return 0
     bus = open_bus(interface=args.interface or rig.bus.interface,
                    channel=args.channel or rig.bus.channel, bitrate=rig.bus.bitrate)
+    granted = enlarge_rx_buffer(bus, RX_BUFFER_BYTES)
+    if granted is not None:
+        log.info("tap: kernel receive buffer %d kB", granted // 1024)
     tel = None if args.no_telemetry or not rig.telemetry.enabled else open_telemetry(
         rig, role="tap", source="bus")
     tap = Tap(codec, tel, speed=args.speed, every=args.every)
@@ -73,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         notifier.stop()
         # Frames the kernel had already queued when the stop came were on the wire too
         # (on a busy CPU the tap lags its socket by a second or more): log them as well.
-        _drain(bus, fanout, max_s=2.0)
+        _drain(bus, fanout, max_s=15.0)
         if writer is not None:
             writer.stop()
         if tel is not None:

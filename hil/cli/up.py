@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from hil import PROJECT_ROOT
+from hil.faults import PROCESS_KINDS
 from hil.supervisor import Child
 
 log = logging.getLogger("hil.up")
@@ -29,6 +30,7 @@ log = logging.getLogger("hil.up")
 #: The recorder and the tap run at this lower priority: when CPU is short (one emulated
 #: CPU in the sandbox), the emulator and the controller must win, never the telemetry.
 TELEMETRY_NICE = 10
+MEMORY_WARM_S = 30.0  # wall: RSS growth is also given from this long after a start
 NATIVE_SPEED = 10.0
 SANDBOX_SPEED = 2.0
 
@@ -58,7 +60,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fault", action="append", default=[], metavar="KIND:START:DUR[:k=v,...]",
                    help="inject a fault (repeatable), in simulated s from the plant's "
                    "ControlStart; added to the scenario's [[faults]].  kill_controller / "
-                   "kill_emulator (SIGKILL at START, restarted at START+DUR) and babble "
+                   "kill_emulator / kill_recorder / kill_tap (SIGKILL at START, restarted "
+                   "at START+DUR) and babble "
                    "(a `hil babble` process) are done here, the rest by the daemons")
     p.set_defaults(func=run)
 
@@ -82,6 +85,12 @@ def _validate(args: argparse.Namespace):
                 raise ConfigError(f"fault {f.label()!r}: key 'frame': no frame {f.frame!r} "
                                   "in the DBC") from None
     args.faults = [*sc.faults, *cli_faults]
+    for f in args.faults:
+        if f.kind == "kill_recorder" and args.record is None:
+            raise ConfigError(f"fault {f.label()!r}: there is no recorder to kill "
+                              "(add --record FILE.rrd)")
+        if f.kind == "kill_tap" and not args.tap:
+            raise ConfigError(f"fault {f.label()!r}: there is no tap to kill (add --tap)")
     zc = zenoh_config_path(rig)
     if rig.telemetry.enabled and not zc.exists():
         raise ConfigError(f"{args.config or 'config/rig.toml'}: key 'telemetry.zenoh_config': "
@@ -165,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.config import zenoh_config_path
     from hil.daemon import StopFlag
     from hil.errors import HilError
+    from hil.memory import MemoryLog
     from hil.supervisor import ChildFailed, Supervisor, describe_exit
 
     t_start = time.time()
@@ -189,7 +199,13 @@ def run(args: argparse.Namespace) -> int:
         common += ["--fault", text]
     if args.config:
         common += ["--config", str(args.config)]
-    sup = Supervisor(run_dir, stop=stop)
+    sup = Supervisor(run_dir, stop=stop, grace=20.0)  # the tap's drain, the recorder's flush
+    mem = MemoryLog(period_s=1.0)  # the children's RSS, every second (wall)
+
+    def sample_memory(force: bool = False) -> None:
+        mem.sample({c.log_file.stem: c.proc.pid for c in sup.children
+                    if c.proc is not None and c.returncode is None}, force=force)
+
     failure: str | None = None
     rec = args.record.resolve() if args.record else None
     ready_timeout = 60.0
@@ -228,9 +244,14 @@ def run(args: argparse.Namespace) -> int:
         from hil.faults import SUPERVISOR_KINDS
 
         own = [f for f in args.faults if f.kind in SUPERVISOR_KINDS]
+
+        sample_memory(force=True)
         if own:
             injector = Injector(own, sup, rig=rig, args=args, channel=channel, py=py,
-                                run_dir=run_dir, children={"emulator": em, "controller": ct},
+                                run_dir=run_dir, children={
+                                    "emulator": em, "controller": ct,
+                                    **({"recorder": r} if rec is not None else {}),
+                                    **({"tap": tp} if args.tap else {})},
                                 ready_timeout=ready_timeout)
             injectors.append(injector)
             injector.prepare()
@@ -238,8 +259,11 @@ def run(args: argparse.Namespace) -> int:
             def tick() -> None:
                 prog()
                 injector.tick()
+                sample_memory()
         else:
-            tick = prog
+            def tick() -> None:
+                prog()
+                sample_memory()
         dead = sup.watch(tick=tick)
         while dead is not None and injectors and injectors[0].absorb(dead):
             dead = sup.watch(tick=tick)
@@ -256,7 +280,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for inj in injectors:
             inj.close()
-        codes = sup.stop_all(order=["controller", "tap", "emulator", "recorder"])
+        sample_memory(force=True)
+        # The tap after the emulator: the bus is quiet by then, so the tap can log what its
+        # socket still holds (it runs at nice +10 and lags on a busy CPU) to the last frame.
+        codes = sup.stop_all(order=["controller", "emulator", "tap", "recorder"])
     report: dict[str, object] = {"scenario": sc.name, "speed": args.speed, "bus": mode,
                                  "channel": channel, "run_dir": str(run_dir),
                                  "exit_codes": codes, "wall_s": time.time() - t_start}
@@ -266,10 +293,20 @@ def run(args: argparse.Namespace) -> int:
             report[name] = json.loads(f.read_text())
     if injectors:
         report["faults"] = injectors[0].report()
+    report["memory"] = mem.report(warm_s=MEMORY_WARM_S)
     ctl = report.get("controller")
     if isinstance(ctl, dict) and ctl.get("first_control_wall"):
         report["time_to_first_control_s"] = ctl["first_control_wall"] - t_start
-    if rec is not None and rec.exists():
+    replaced = sorted(rec.parent.glob(f"{rec.stem}.*{rec.suffix}")) if rec is not None else []
+    if rec is not None and replaced and injectors and injectors[0].restarts.get("recorder"):
+        # kill_recorder: the run is split over the killed recorder's file and its
+        # replacement's; no single file has it all, so there is no one review of it.
+        recs = [str(rec), *(str(f) for f in replaced)]
+        report["recordings"] = recs
+        files = ", ".join(recs)
+        print(f"the recorder was killed and replaced: the run is in {files}; review each "
+              "with `hil review`", file=sys.stderr)
+    elif rec is not None and rec.exists():
         try:
             from hil.review import review_recording
 
@@ -305,6 +342,11 @@ def _print_report(report: dict, *, as_json: bool) -> None:
         print(f"  controller: {c.get('cycles')} cycles, {c.get('overruns')} overruns, "
               f"lateness p99 {1e6 * (c.get('lateness_p99') or 0):.0f} us, sensor-to-command "
               f"p99 {1e6 * (c.get('latency_p99') or 0):.0f} us")
+    mem = report.get("memory")
+    if isinstance(mem, dict) and mem:
+        parts = [f"{name} {s['rss_start_MiB']:.1f} -> {s['rss_end_MiB']:.1f}"
+                 for name, series in mem.items() for s in series if s.get("samples")]
+        print(f"  resident memory (MiB, first -> last sample): {', '.join(parts)}")
     if "time_to_first_control_s" in report:
         print(f"  time from `hil up` to the first controlled cycle: "
               f"{report['time_to_first_control_s']:.2f} s; wall time {report['wall_s']:.1f} s")
@@ -401,7 +443,7 @@ class Injector:
             standby_file(child.ready_file).unlink(missing_ok=True)
             self.babblers[id(f)] = self.sup.spawn(child)
         for f in self.schedule.faults:
-            if f.kind in ("kill_controller", "kill_emulator"):
+            if f.kind in PROCESS_KINDS:
                 # Warm, its bus open, its telemetry not yet (the Zenoh port of its role is
                 # the running one's): released at the restart.
                 self._spawn_standby(f.kind.removeprefix("kill_"))
@@ -411,8 +453,14 @@ class Injector:
 
         n = self.restarts.get(name, 0) + 1
         old = self.children[name]
-        argv = [a for a in old.argv if a != "--standby"]
+        argv = [a for a in old.argv if a not in ("--standby", "--live")]
+        for flag in ("--out", "--log"):  # the recorder's and the tap's file: its own
+            if flag in argv:
+                i = argv.index(flag) + 1
+                f = Path(argv[i])
+                argv[i] = str(f.with_name(f"{f.stem}.{n + 1}{f.suffix}"))
         new = _Replacement(name, [*argv, "--standby"], self.run_dir, n=n)
+        new.nice, new.env = old.nice, old.env
         standby_file(new.ready_file).unlink(missing_ok=True)
         self.sup.spawn(new)
         self.standby.setdefault(name, []).append(new)
@@ -436,7 +484,7 @@ class Injector:
     def _start(self, f) -> None:
         import signal as _signal
 
-        if f.kind in ("kill_controller", "kill_emulator"):
+        if f.kind in PROCESS_KINDS:
             name = f.kind.removeprefix("kill_")
             child = self.children[name]
             if child.returncode is None:
@@ -451,7 +499,7 @@ class Injector:
                 self._release(child)
 
     def _end(self, f) -> None:
-        if f.kind in ("kill_controller", "kill_emulator"):
+        if f.kind in PROCESS_KINDS:
             name = f.kind.removeprefix("kill_")
             child = self.standby[name].pop(0)
             self.restarts[name] = self.restarts.get(name, 0) + 1

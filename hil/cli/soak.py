@@ -1,0 +1,67 @@
+"""``hil soak``: an hour (simulated) of the recorded rig with a fault every two minutes.
+
+One ``hil up --bus native --record --tap`` run of paper-set2 for --duration
+simulated seconds, with a fault (in turn: frame loss, sensor noise, delay,
+actuator gain, corruption, sensor offset, a step in c, duplicates, a silent bus,
+a door opened) every --every seconds.  Reports the resident memory of each
+process at the start, after 30 s and at the end, the overruns, the CAN frames
+and telemetry samples lost, and the plant's safety.  Writes DIR/soak.md and
+DIR/soak.json; exits 1 when a safety property is violated.  Without vcan on this
+kernel it runs inside the UML sandbox (at --speed 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from hil import PROJECT_ROOT
+from hil.cli._runs import add_run_options, run_in_sandbox_if_needed, speed_and_where
+
+log = logging.getLogger("hil.soak")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("soak", help="a long run with periodic faults: memory, losses, safety",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_run_options(p, duration="3600", out="out/soak")
+    p.add_argument("--every", type=float, default=None, metavar="S",
+                   help="a 10 s fault every S simulated s (default 120)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil import soak
+    from hil.config import load_rig, load_scenario
+    from hil.errors import ConfigError
+
+    load_rig(args.config)
+    scenario = args.scenario or soak.SCENARIO
+    load_scenario(scenario)
+    duration = args.duration or soak.DURATION_S
+    every = args.every or soak.EVERY_S
+    try:
+        soak.schedule(duration, every=every)
+    except ValueError as exc:
+        raise ConfigError(f"--every {every:g}: {exc}") from None
+    if args.speed is not None and not 0 < args.speed <= 1000:
+        raise ConfigError(f"--speed: {args.speed} outside (0, 1000]")
+    rc = run_in_sandbox_if_needed(args, "soak")
+    if rc is not None:
+        return rc
+    speed, where = speed_and_where(args)
+    out = (args.out or PROJECT_ROOT / "out" / "soak").resolve()
+    command = "hil " + " ".join(a for a in sys.argv[1:])
+    res, md = soak.run_soak(out=out, speed=speed, scenario=scenario, duration=duration,
+                            every=every, config=args.config, command=command,
+                            where=where)
+    (out / "soak.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
+    (out / "soak.md").write_text(md)
+    print(json.dumps(res, indent=2, default=str) if args.json else md)
+    print(f"soak report: {out / 'soak.md'}, {out / 'soak.json'}", file=sys.stderr)
+    if res["violations"]:
+        print(f"error: {len(res['violations'])} safety violation(s)", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,86 @@
+"""Resident memory of the rig's processes over a run (for ``hil up`` and the soak).
+
+Linux only: ``VmRSS`` from ``/proc/PID/status``.  A process is followed by name
+(``emulator``, ``controller``, ...); one that is restarted (a killed daemon's
+replacement) starts a new series, so the growth of each series is that of one
+process from its first sample to its last.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+
+def rss_kib(pid: int) -> int | None:
+    """VmRSS of ``pid`` in KiB, None once it is gone (or on a system without /proc)."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+@dataclass
+class Series:
+    """The RSS samples of one process: (wall time, KiB)."""
+
+    name: str
+    pid: int
+    samples: list[tuple[float, int]] = field(default_factory=list)
+
+    def summary(self, *, warm_s: float) -> dict[str, object]:
+        """First, last and peak RSS in MiB, and the growth from the first sample and from
+        the first one at least ``warm_s`` after it (start-up allocations done)."""
+        if not self.samples:
+            return {"pid": self.pid, "samples": 0}
+        t0, first = self.samples[0]
+        last = self.samples[-1][1]
+        warm = next((kib for t, kib in self.samples if t - t0 >= warm_s), None)
+        mib = 1.0 / 1024.0
+        out: dict[str, object] = {
+            "pid": self.pid, "samples": len(self.samples),
+            "span_s": round(self.samples[-1][0] - t0, 1),
+            "rss_start_MiB": round(first * mib, 2), "rss_end_MiB": round(last * mib, 2),
+            "rss_peak_MiB": round(max(k for _, k in self.samples) * mib, 2),
+            "growth_MiB": round((last - first) * mib, 2)}
+        if warm is not None:
+            out["rss_warm_MiB"] = round(warm * mib, 2)
+            out["growth_after_warm_MiB"] = round((last - warm) * mib, 2)
+        return out
+
+
+class MemoryLog:
+    """Samples the RSS of named processes at most every ``period_s`` (wall)."""
+
+    def __init__(self, period_s: float = 1.0, *, clock=time.monotonic) -> None:
+        self.period_s = period_s
+        self.clock = clock
+        self.series: list[Series] = []
+        self._last = -float("inf")
+
+    def sample(self, procs: dict[str, int], *, force: bool = False) -> None:
+        """One sample of each ``name -> pid`` (alive ones), if the period has passed."""
+        now = self.clock()
+        if not force and now - self._last < self.period_s:
+            return
+        self._last = now
+        for name, pid in procs.items():
+            kib = rss_kib(pid)
+            if kib is None:
+                continue
+            s = next((s for s in reversed(self.series) if s.name == name), None)
+            if s is None or s.pid != pid:
+                s = Series(name, pid)
+                self.series.append(s)
+            s.samples.append((now, kib))
+
+    def report(self, *, warm_s: float = 30.0) -> dict[str, list[dict[str, object]]]:
+        """``name -> [summary of each process of that name, in start order]``."""
+        out: dict[str, list[dict[str, object]]] = {}
+        for s in self.series:
+            out.setdefault(s.name, []).append(s.summary(warm_s=warm_s))
+        return out

@@ -1,0 +1,242 @@
+"""``hil soak``: one long recorded ``hil up`` run with a fault every few minutes.
+
+What a long run shows that the short campaign runs do not: resident memory of
+every process at the start and the end (and after a warm-up), overruns over the
+hour, frames and telemetry samples lost, and whether the plant stayed safe and
+was taken back after every fault.  The faults rotate through :data:`ROTATION`
+(the in-process kinds: processes are not killed, so each one lives the whole run
+and its memory growth is its own).
+
+Frames lost: the tap's candump log is the bus as a third node saw it.  Every gap
+in a frame's E2E counter there is a lost (or, during a ``duplicate``/``replay``
+fault, a repeated) frame; gaps inside a fault's window (plus
+:data:`FAULT_MARGIN_S`) are the fault's, the rest are losses.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.faults import parse_fault
+
+SCENARIO = "paper-set2"
+DURATION_S = 3600.0
+EVERY_S = 120.0
+FAULT_S = 10.0
+FIRST_S = 60.0
+FAULT_MARGIN_S = 2.0  # s (sim) after a fault's end still counted as its effect
+#: The faults, in turn (``{t}`` is the start, ``{d}`` the duration).
+ROTATION = (
+    "frame_loss:{t}:{d}:p=0.3",
+    "sensor_noise:{t}:{d}:sigma_K=2",
+    "delay:{t}:{d}:delay_s=0.05,jitter_s=0.03,target=controller",
+    "actuator_gain:{t}:{d}:gain=0.5",
+    "corrupt:{t}:{d}:p=0.2",
+    "sensor_offset:{t}:{d}:offset_K=-20,channel=2",
+    "plant_c_step:{t}:{d}:factor=1.25",
+    "duplicate:{t}:{d}:target=controller",
+    "silence:{t}:{d}",
+    "plant_door:{t}:{d}:S12_m2=12",
+)
+
+
+def schedule(duration: float, *, every: float = EVERY_S, first: float = FIRST_S,
+             length: float = FAULT_S) -> list[str]:
+    """The soak's faults: one every ``every`` s from ``first``, each ``length`` s, the
+    last one ending at least ``every`` before the end (time to recover)."""
+    if not 0 < length < every:
+        raise ValueError(f"a fault of {length} s every {every} s")
+    out, t, i = [], first, 0
+    while t + length + every <= duration:
+        out.append(ROTATION[i % len(ROTATION)].format(t=f"{t:g}", d=f"{length:g}"))
+        t += every
+        i += 1
+    return out
+
+
+def _sim_of_wall(bus_log: Path, codec: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(wall, plant sim time) pairs from the PlantClock frames of a candump log."""
+    import can
+
+    from hil.errors import FrameError
+
+    fid = codec.frame_id("PlantClock")
+    wall, sim = [], []
+    for msg in can.LogReader(str(bus_log)):
+        if msg.arbitration_id == fid and not msg.is_extended_id and len(msg.data) == 8:
+            try:
+                d = codec.decode_unchecked(msg)
+            except FrameError:
+                continue
+            if d.crc_ok:
+                wall.append(msg.timestamp)
+                sim.append(float(d.signals["SimTime"]))
+    return np.asarray(wall), np.asarray(sim)
+
+
+def counter_gaps(bus_log: Path, codec: Any, windows: list[tuple[float, float]]
+                 ) -> dict[str, Any]:
+    """E2E counter gaps per frame in the tap's log, inside and outside ``windows``
+    (plant sim time)."""
+    import can
+
+    from hil.e2e import COUNTER_MODULUS
+    from hil.errors import FrameError
+
+    if not bus_log.exists():
+        return {"error": "no bus log"}
+    wall, sim = _sim_of_wall(bus_log, codec)
+    names = {f.frame_id: f.name for f in codec.frames}  # every DBC frame carries E2E
+    last: dict[int, int] = {}
+    inside, outside = Counter(), Counter()
+    frames = 0
+    first_out: list[float] = []
+    for msg in can.LogReader(str(bus_log)):
+        frames += 1
+        name = names.get(msg.arbitration_id)
+        if name is None or msg.is_extended_id or len(msg.data) < 2:
+            continue
+        try:
+            d = codec.decode_unchecked(msg)
+        except FrameError:
+            continue
+        if not d.crc_ok:
+            continue
+        c = d.counter
+        prev = last.get(msg.arbitration_id)
+        last[msg.arbitration_id] = c
+        if prev is None:
+            continue
+        missing = (c - prev - 1) % COUNTER_MODULUS
+        if missing == 0:
+            continue
+        t = float(np.interp(msg.timestamp, wall, sim)) if wall.size else math.nan
+        if any(a <= t <= b + FAULT_MARGIN_S for a, b in windows):
+            inside[name] += missing
+        else:
+            outside[name] += missing
+            if len(first_out) < 5:
+                first_out.append(round(t, 2))
+    return {"frames_logged": frames, "gaps_in_fault_windows": dict(inside),
+            "lost_outside_faults": dict(outside),
+            "lost_outside_faults_total": sum(outside.values()),
+            "first_losses_at_s": first_out}
+
+
+def analyze(report: dict[str, Any], faults: list[str], *, rig: Any, codec: Any,
+            duration: float) -> dict[str, Any]:
+    """The soak's figures from the run's report and files."""
+    from hil.campaign import analyze_run
+
+    run_dir = Path(report["run_dir"])
+    base = analyze_run(report, None, rig=rig, codec=codec, baseline=None, duration=duration)
+    emu = report.get("emulator") or {}
+    ctl = report.get("controller") or {}
+    cs = emu.get("control_start")
+    fs = [parse_fault(f) for f in faults]
+    windows = [] if cs is None else [(cs + f.start_s, cs + f.end_s) for f in fs]
+    res: dict[str, Any] = {
+        "up_rc": report.get("up_rc"), "wall_s": base.get("wall_s"),
+        "faults": len(faults), "memory": report.get("memory"),
+        "overruns": {n: {"overruns": s.get("overruns"), "cycles": s.get("cycles"),
+                         "skipped_pct": round(100 * (s.get("overruns") or 0)
+                                              / max(1, (s.get("overruns") or 0)
+                                                    + (s.get("cycles") or 0)), 2)}
+                     for n, s in (("emulator", emu), ("controller", ctl))},
+        "bus": {"emulator_tx": emu.get("tx_frames"), "controller_tx": ctl.get("tx_frames"),
+                "tap": report.get("tap"),
+                **counter_gaps(run_dir / "bus.log", codec, windows)},
+        "safety": {k: base.get(k) for k in ("peak_dT_K", "envelope_ok", "heat_in_rating",
+                                             "invalid_applied", "unverified_applied")},
+        "plant": {k: emu.get(k) for k in ("mode", "watchdog_trips", "interlocks",
+                                          "sim_time_s")},
+        "controller": {k: ctl.get(k) for k in ("state", "cycles", "overruns", "latency_p99",
+                                               "lateness_p99", "rx_rejected")},
+        "recording": base.get("recording"), "recording_complete": base.get("recording_complete"),
+        "violations": list(base.get("safety_violations") or []),
+    }
+    # Taken back after every fault: RUNNING at the end of the controlled window.
+    from hil.campaign import load_trace
+
+    tr = load_trace(run_dir)
+    if tr is not None and math.isfinite(tr["control_start"]):
+        tf = tr["t"] - tr["control_start"]
+        end = (tf > duration - 30.0) & (tf <= duration - 1.0)
+        res["running_at_end"] = bool(end.any() and np.all(tr["mode"][end] == 1))
+        if not res["running_at_end"]:
+            res["violations"].append("the plant was not RUNNING over the last 30 s")
+    return res
+
+
+def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
+    """The soak report."""
+    lines = [f"# Soak run: {meta['scenario']}, {meta['duration_s']:g} s simulated at "
+             f"{meta['speed']:g}x", "",
+             f"Run {meta['date']} by `{meta['command']}` ({meta['where']}); "
+             f"{res['faults']} faults (one every {meta['every_s']:g} s, "
+             f"{meta['fault_s']:g} s each, in turn: "
+             f"{', '.join(sorted({f.split(':')[0] for f in meta['fault_list']}))}); wall time "
+             f"{res['wall_s']:.0f} s.  Verdict: "
+             f"**{'PASS' if not res['violations'] else 'FAIL'}**.", "",
+             "## Resident memory (MiB)", "",
+             "| process | start | after 30 s | end | peak | growth | growth after 30 s |",
+             "|---|---|---|---|---|---|---|"]
+    for name, series in (res.get("memory") or {}).items():
+        for s in series:
+            if not s.get("samples"):
+                continue
+            lines.append(f"| {name} | {s['rss_start_MiB']:.1f} | {s.get('rss_warm_MiB', '-')} "
+                         f"| {s['rss_end_MiB']:.1f} | {s['rss_peak_MiB']:.1f} | "
+                         f"{s['growth_MiB']:+.2f} | {s.get('growth_after_warm_MiB', '-')} |")
+    o = res["overruns"]
+    b = res["bus"]
+    rec = res.get("recording") or {}
+    sf = res["safety"]
+    lines += ["", "## Timing, frames, samples", "",
+              f"- overruns: emulator {o['emulator']['overruns']} of "
+              f"{(o['emulator']['overruns'] or 0) + (o['emulator']['cycles'] or 0)} ticks "
+              f"({o['emulator']['skipped_pct']} %), controller {o['controller']['overruns']} of "
+              f"{(o['controller']['overruns'] or 0) + (o['controller']['cycles'] or 0)} cycles "
+              f"({o['controller']['skipped_pct']} %)",
+              f"- CAN: emulator sent {b.get('emulator_tx')}, controller {b.get('controller_tx')};"
+              f" the tap logged {b.get('frames_logged')}; E2E counter gaps in its log inside "
+              f"fault windows {b.get('gaps_in_fault_windows')}, outside them (frames lost) "
+              f"{b.get('lost_outside_faults_total')} {b.get('lost_outside_faults') or ''}",
+              f"- telemetry: the recorder received {rec.get('received')}, recorded "
+              f"{rec.get('recorded')}, lost {rec.get('lost')}, malformed {rec.get('malformed')};"
+              f" `rerun rrd verify`: {'ok' if rec.get('verify_ok') else 'FAILED'}",
+              "", "## Safety", "",
+              f"- peak ΔT {sf.get('peak_dT_K')} K, envelope "
+              f"{'ok' if sf.get('envelope_ok') and sf.get('heat_in_rating') else 'LEFT'}, "
+              f"invalid commands applied {sf.get('invalid_applied')}",
+              f"- plant: {res['plant'].get('watchdog_trips')} watchdog trips, "
+              f"{res['plant'].get('interlocks')} interlocks; RUNNING over the last 30 s: "
+              f"{res.get('running_at_end')}",
+              f"- violations: {res['violations'] or 'none'}", ""]
+    return "\n".join(lines)
+
+
+def run_soak(*, out: Path, speed: float, scenario: str = SCENARIO,
+             duration: float = DURATION_S, every: float = EVERY_S, config: Path | None = None,
+             where: str = "", command: str = "hil soak") -> tuple[dict[str, Any], str]:
+    from hil.campaign import run_up
+    from hil.config import load_codec, load_rig
+
+    rig = load_rig(config)
+    codec = load_codec(rig, config)
+    faults = schedule(duration, every=every)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = run_up("soak", out, scenario=scenario, duration=duration, speed=speed, faults=faults,
+                 config=config, timeout=1.5 * duration / speed + 600)
+    res = analyze(rep, faults, rig=rig, codec=codec, duration=duration)
+    meta = {"scenario": scenario, "duration_s": duration, "speed": speed, "every_s": every,
+            "fault_s": FAULT_S, "fault_list": faults, "date": time.strftime("%Y-%m-%d %H:%M"),
+            "where": where, "command": command}
+    res["meta"] = meta
+    return res, markdown(res, meta)

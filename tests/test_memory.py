@@ -1,0 +1,77 @@
+"""hil.memory: RSS series per named process, growth measured from /proc."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from hil.memory import MemoryLog, rss_kib
+
+pytestmark = pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs /proc")
+
+GROW = """
+import sys
+sys.stdout.write("ready\\n"); sys.stdout.flush()
+sys.stdin.readline()
+block = bytearray(40 * 1024 * 1024)  # touched: resident
+for i in range(0, len(block), 4096):
+    block[i] = 1
+sys.stdout.write("grown\\n"); sys.stdout.flush()
+sys.stdin.readline()
+"""
+
+
+def test_rss_of_this_process_and_of_a_gone_one() -> None:
+    kib = rss_kib(os.getpid())
+    assert kib is not None and kib > 1024
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    assert rss_kib(p.pid) is None
+
+
+def test_growth_of_a_child_is_measured() -> None:
+    t = [0.0]
+    mem = MemoryLog(period_s=1.0, clock=lambda: t[0])
+    p = subprocess.Popen([sys.executable, "-c", GROW], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline() == "ready\n"
+        mem.sample({"child": p.pid})
+        t[0] = 0.5
+        mem.sample({"child": p.pid})  # inside the period: no sample
+        p.stdin.write("\n")
+        p.stdin.flush()
+        assert p.stdout.readline() == "grown\n"
+        t[0] = 40.0
+        mem.sample({"child": p.pid})
+        (s,) = mem.report(warm_s=30.0)["child"]
+        assert s["samples"] == 2
+        assert 38.0 <= s["growth_MiB"] <= 48.0, s
+        assert s["growth_after_warm_MiB"] == 0.0  # the warm sample is the last one
+        assert s["rss_peak_MiB"] == s["rss_end_MiB"] > s["rss_start_MiB"]
+    finally:
+        p.stdin.close()
+        p.wait(10)
+
+
+def test_a_restarted_process_starts_a_new_series() -> None:
+    mem = MemoryLog(period_s=0.0)
+    a = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    b = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        mem.sample({"controller": a.pid})
+        mem.sample({"controller": a.pid})
+        a.kill()
+        a.wait()
+        mem.sample({"controller": a.pid})  # gone: not sampled
+        mem.sample({"controller": b.pid})
+        first, second = mem.report()["controller"]
+        assert (first["pid"], first["samples"]) == (a.pid, 2)
+        assert (second["pid"], second["samples"]) == (b.pid, 1)
+    finally:
+        for p in (a, b):
+            p.kill()
+            p.wait()

@@ -1,0 +1,61 @@
+"""hil.soak: the fault schedule, and frames lost counted from a tap's log (E2E gaps)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import pytest
+
+from hil.codec import Codec
+from hil.faults import parse_fault
+from hil.soak import FAULT_MARGIN_S, ROTATION, counter_gaps, schedule
+
+CODEC = Codec()
+
+
+def test_schedule_rotates_and_leaves_time_to_recover() -> None:
+    faults = schedule(3600.0)
+    assert len(faults) == 29  # 60, 180, ..., 3420 s
+    parsed = [parse_fault(f) for f in faults]
+    assert [f.start_s for f in parsed] == [60.0 + 120.0 * i for i in range(29)]
+    assert all(f.duration_s == 10.0 for f in parsed)
+    assert parsed[-1].end_s + 120.0 <= 3600.0
+    kinds = [f.kind for f in parsed]
+    assert kinds[:len(ROTATION)] == [r.split(":")[0] for r in ROTATION]
+    assert not {"kill_controller", "kill_emulator"} & set(kinds)  # processes live all hour
+    with pytest.raises(ValueError, match="every"):
+        schedule(600.0, every=10.0, length=10.0)
+
+
+def write_log(path: Path, drops: set[int], n: int = 400) -> None:
+    """PlantClock and PlantTemps every 10 ms of sim (wall = sim here), PlantTemps number
+    i (0-based) left out for i in ``drops`` (its counter still advanced: a lost frame)."""
+    clock, temps = CODEC.encoder("PlantClock"), CODEC.encoder("PlantTemps")
+    with can.CanutilsLogWriter(str(path), channel="vcan0") as w:
+        for i in range(n):
+            t = 1000.0 + 0.01 * i
+            m = clock.encode(ClockFlags=0, SimTime=0.01 * i, RxRejected=0)
+            w.on_message_received(can.Message(timestamp=t, arbitration_id=m.arbitration_id,
+                                              data=m.data, is_extended_id=False))
+            m = temps.encode(dT1=500.0, dT2=700.0, SensorStatus=0)
+            if i not in drops:
+                w.on_message_received(can.Message(timestamp=t + 0.001, data=m.data,
+                                                  arbitration_id=m.arbitration_id,
+                                                  is_extended_id=False))
+
+
+def test_counter_gaps_split_by_fault_window(tmp_path: Path) -> None:
+    log = tmp_path / "bus.log"
+    # Lost: 2 frames at 0.5 s (outside), 3 at 2.0 s (inside the window 1.8..1.9 + margin).
+    write_log(log, drops={50, 51, 200, 201, 202})
+    r = counter_gaps(log, CODEC, windows=[(1.8, 1.9)])
+    assert r["frames_logged"] == 800 - 5
+    assert r["lost_outside_faults"] == {"PlantTemps": 2}
+    assert r["lost_outside_faults_total"] == 2
+    assert r["gaps_in_fault_windows"] == {"PlantTemps": 3}
+    assert r["first_losses_at_s"] == [pytest.approx(0.52, abs=0.011)]
+    assert 1.9 + FAULT_MARGIN_S > 2.02
+    clean = tmp_path / "clean.log"
+    write_log(clean, drops=set())
+    assert counter_gaps(clean, CODEC, windows=[])["lost_outside_faults_total"] == 0
