@@ -126,7 +126,8 @@ def run_up(name: str, out: Path, *, scenario: str, duration: float, speed: float
     run_dir.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", "up", "--bus", "native",
             "--scenario", scenario, "--duration", str(duration), "--speed", str(speed),
-            "--record", str(run_dir / "run.rrd"), "--tap", "--run-dir", str(run_dir), "--json"]
+            "--record", str(run_dir / "run.rrd"), "--tap", "--run-dir", str(run_dir), "--json",
+            "--no-review"]  # the analysis here reads the files, not hil up's review
     if config is not None:
         argv += ["--config", str(config)]
     for f in faults:
@@ -144,6 +145,8 @@ def run_up(name: str, out: Path, *, scenario: str, duration: float, speed: float
         report = json.loads(stdout[stdout.index("{"):]) if "{" in stdout else {}
     except ValueError:
         report = {}
+    if not report and (run_dir / "report.json").exists():  # hil up died after the run
+        report = json.loads((run_dir / "report.json").read_text())
     report["up_rc"] = rc
     report["wall_s"] = time.monotonic() - t0
     report["run_dir"] = str(run_dir)

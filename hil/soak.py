@@ -15,6 +15,7 @@ fault, a repeated) frame; gaps inside a fault's window (plus
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections import Counter
@@ -161,8 +162,17 @@ def analyze(report: dict[str, Any], faults: list[str], *, rig: Any, codec: Any,
         "recording": base.get("recording"), "recording_complete": base.get("recording_complete"),
         "violations": list(base.get("safety_violations") or []),
     }
+    # The controller leaving RUNNING: expected inside a fault's window, a finding outside.
+    from hil.campaign import controller_transitions, load_trace
+
+    off = [(t, state, code) for t, state, code in controller_transitions(run_dir)
+           if state != "RUNNING"]
+    outside = [(round(t - (cs or 0.0), 2), state, code) for t, state, code in off
+               if not any(a <= t <= b + FAULT_MARGIN_S for a, b in windows)]
+    res["controller_not_running"] = {"in_fault_windows": len(off) - len(outside),
+                                     "outside_faults": len(outside),
+                                     "first_outside": outside[:5]}
     # Taken back after every fault: RUNNING at the end of the controlled window.
-    from hil.campaign import load_trace
 
     tr = load_trace(run_dir)
     if tr is not None and math.isfinite(tr["control_start"]):
@@ -195,6 +205,7 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
                          f"| {s['rss_end_MiB']:.1f} | {s['rss_peak_MiB']:.1f} | "
                          f"{s['growth_MiB']:+.2f} | {s.get('growth_after_warm_MiB', '-')} |")
     o = res["overruns"]
+    cn = res.get("controller_not_running") or {}
     b = res["bus"]
     rec = res.get("recording") or {}
     sf = res["safety"]
@@ -215,6 +226,10 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
               f"- peak ΔT {sf.get('peak_dT_K')} K, envelope "
               f"{'ok' if sf.get('envelope_ok') and sf.get('heat_in_rating') else 'LEFT'}, "
               f"invalid commands applied {sf.get('invalid_applied')}",
+              f"- controller left RUNNING {cn.get('in_fault_windows')} times inside fault "
+              f"windows and {cn.get('outside_faults')} times outside them (load: the plant's "
+              f"frames stale for {meta.get('stale_timeout_s', '?')} s), first outside at "
+              f"{cn.get('first_outside')}",
               f"- plant: {res['plant'].get('watchdog_trips')} watchdog trips, "
               f"{res['plant'].get('interlocks')} interlocks; RUNNING over the last 30 s: "
               f"{res.get('running_at_end')}",
@@ -226,17 +241,35 @@ def run_soak(*, out: Path, speed: float, scenario: str = SCENARIO,
              duration: float = DURATION_S, every: float = EVERY_S, config: Path | None = None,
              where: str = "", command: str = "hil soak") -> tuple[dict[str, Any], str]:
     from hil.campaign import run_up
-    from hil.config import load_codec, load_rig
+    from hil.config import load_rig
 
     rig = load_rig(config)
-    codec = load_codec(rig, config)
     faults = schedule(duration, every=every)
     out.mkdir(parents=True, exist_ok=True)
     rep = run_up("soak", out, scenario=scenario, duration=duration, speed=speed, faults=faults,
                  config=config, timeout=1.5 * duration / speed + 600)
-    res = analyze(rep, faults, rig=rig, codec=codec, duration=duration)
     meta = {"scenario": scenario, "duration_s": duration, "speed": speed, "every_s": every,
             "fault_s": FAULT_S, "fault_list": faults, "date": time.strftime("%Y-%m-%d %H:%M"),
-            "where": where, "command": command}
+            "where": where, "command": command,
+            "stale_timeout_s": rig.controller.stale_timeout_s}
+    (Path(rep["run_dir"]) / "up-report.json").write_text(
+        json.dumps({"report": rep, "meta": meta}, indent=2, default=str) + "\n")
+    return reanalyze(out, config=config)
+
+
+def reanalyze(out: Path, *, config: Path | None = None) -> tuple[dict[str, Any], str]:
+    """The figures again from a soak's files (``OUT/soak/up-report.json`` and the run's
+    logs, trace, bus log and recording)."""
+    from hil.config import load_codec, load_rig
+    from hil.errors import HilError
+
+    f = out / "soak" / "up-report.json"
+    if not f.exists():
+        raise HilError(f"{f}: no soak run here")
+    saved = json.loads(f.read_text())
+    rep, meta = saved["report"], saved["meta"]
+    rig = load_rig(config)
+    res = analyze(rep, meta["fault_list"], rig=rig, codec=load_codec(rig, config),
+                  duration=meta["duration_s"])
     res["meta"] = meta
     return res, markdown(res, meta)

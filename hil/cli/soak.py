@@ -16,6 +16,7 @@ import argparse
 import json
 import logging
 import sys
+from pathlib import Path
 
 from hil import PROJECT_ROOT
 from hil.cli._runs import add_run_options, run_in_sandbox_if_needed, speed_and_where
@@ -27,6 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("soak", help="a long run with periodic faults: memory, losses, safety",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_options(p, duration="3600", out="out/soak")
+    p.add_argument("--analyze", action="store_true",
+                   help="no run: the report again from the soak run in --out")
     p.add_argument("--every", type=float, default=None, metavar="S",
                    help="a 10 s fault every S simulated s (default 120)")
     p.set_defaults(func=run)
@@ -48,18 +51,25 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--every {every:g}: {exc}") from None
     if args.speed is not None and not 0 < args.speed <= 1000:
         raise ConfigError(f"--speed: {args.speed} outside (0, 1000]")
+    out = (args.out or PROJECT_ROOT / "out" / "soak").resolve()
+    if args.analyze:
+        res, md = soak.reanalyze(out, config=args.config)
+        return _write(out, res, md, as_json=args.json)
     rc = run_in_sandbox_if_needed(args, "soak")
     if rc is not None:
         return rc
     speed, where = speed_and_where(args)
-    out = (args.out or PROJECT_ROOT / "out" / "soak").resolve()
     command = "hil " + " ".join(a for a in sys.argv[1:])
     res, md = soak.run_soak(out=out, speed=speed, scenario=scenario, duration=duration,
                             every=every, config=args.config, command=command,
                             where=where)
+    return _write(out, res, md, as_json=args.json)
+
+
+def _write(out: Path, res: dict, md: str, *, as_json: bool) -> int:
     (out / "soak.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
     (out / "soak.md").write_text(md)
-    print(json.dumps(res, indent=2, default=str) if args.json else md)
+    print(json.dumps(res, indent=2, default=str) if as_json else md)
     print(f"soak report: {out / 'soak.md'}, {out / 'soak.json'}", file=sys.stderr)
     if res["violations"]:
         print(f"error: {len(res['violations'])} safety violation(s)", file=sys.stderr)

@@ -57,6 +57,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", type=Path, metavar="DIR",
                    help="where logs and summaries go (default out/runs/<time>-<scenario>)")
     p.add_argument("--json", action="store_true", help="print the final report as JSON")
+    p.add_argument("--no-review", action="store_true",
+                   help="skip the review of the recording at the end (a long run's recording "
+                   "takes memory and minutes to review; `hil review` does it later)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:START:DUR[:k=v,...]",
                    help="inject a fault (repeatable), in simulated s from the plant's "
                    "ControlStart; added to the scenario's [[faults]].  kill_controller / "
@@ -172,7 +175,7 @@ class Progress:
 
 def run(args: argparse.Namespace) -> int:
     from hil.config import zenoh_config_path
-    from hil.daemon import StopFlag
+    from hil.daemon import StopFlag, write_atomic
     from hil.errors import HilError
     from hil.memory import MemoryLog
     from hil.supervisor import ChildFailed, Supervisor, describe_exit
@@ -297,6 +300,8 @@ def run(args: argparse.Namespace) -> int:
     ctl = report.get("controller")
     if isinstance(ctl, dict) and ctl.get("first_control_wall"):
         report["time_to_first_control_s"] = ctl["first_control_wall"] - t_start
+    # Written before the review, which can take long (or fail): nothing of the run is lost.
+    write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str) + "\n")
     replaced = sorted(rec.parent.glob(f"{rec.stem}.*{rec.suffix}")) if rec is not None else []
     if rec is not None and replaced and injectors and injectors[0].restarts.get("recorder"):
         # kill_recorder: the run is split over the killed recorder's file and its
@@ -306,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
         files = ", ".join(recs)
         print(f"the recorder was killed and replaced: the run is in {files}; review each "
               "with `hil review`", file=sys.stderr)
+    elif rec is not None and rec.exists() and args.no_review:
+        report["recording"] = str(rec)
     elif rec is not None and rec.exists():
         try:
             from hil.review import review_recording
