@@ -62,19 +62,24 @@ def controller_fields(i: int) -> dict[str, object]:
             "feasible": True, "Tf1_cmd": 1e3, "Tf2_cmd": 2e3, "state": 2, "fault": 0}
 
 
+def start_recorder(cfg: Path, out: Path, ready: Path, log: Path) -> subprocess.Popen:
+    """`hil record --out OUT` on the Zenoh config ``cfg``, once it is subscribed."""
+    with log.open("w") as err:
+        rec = subprocess.Popen([sys.executable, "-c", HIL, "--log-level", "WARNING", "record",
+                                "--out", str(out), "--zenoh", str(cfg), "--ready-file",
+                                str(ready)], stderr=err, env={**os.environ, "CI": "1"})
+    while not ready.exists():
+        if rec.poll() is not None:
+            raise SystemExit(f"recorder exited with {rec.returncode} (log: {log})")
+        time.sleep(0.05)
+    return rec
+
+
 def run_rate(rate: float, seconds: float, directory: Path) -> dict[str, float]:
     cfg = peer_config(directory)
     out, ready = directory / f"bench-{int(rate)}.rrd", directory / f"ready-{int(rate)}"
-    env = {**os.environ, "CI": "1"}
-    with (directory / f"record-{int(rate)}.log").open("w") as err:
-        rec = subprocess.Popen([sys.executable, "-c", HIL, "--log-level", "WARNING", "record",
-                                "--out", str(out), "--zenoh", str(cfg), "--ready-file",
-                                str(ready)], stderr=err, env=env)
+    rec = start_recorder(cfg, out, ready, directory / f"record-{int(rate)}.log")
     try:
-        while not ready.exists():
-            if rec.poll() is not None:
-                raise SystemExit(f"recorder exited with {rec.returncode}")
-            time.sleep(0.05)
         with open_session(cfg, role="plant") as session:
             plant = Telemetry(session, source="plant", queue_size=65536)
             ctl = Telemetry(session, source="controller", queue_size=65536)

@@ -9,8 +9,8 @@ and its memory growth is its own).
 
 Frames lost: the tap's candump log is the bus as a third node saw it.  Every gap
 in a frame's E2E counter there is a lost (or, during a ``duplicate``/``replay``
-fault, a repeated) frame; gaps inside a fault's window (plus
-:data:`FAULT_MARGIN_S`) are the fault's, the rest are losses.
+fault, a repeated) frame; gaps inside a fault's window (widened by
+:data:`FAULT_MARGIN_S` on each side) are the fault's, the rest are losses.
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ DURATION_S = 3600.0
 EVERY_S = 120.0
 FAULT_S = 10.0
 FIRST_S = 60.0
-FAULT_MARGIN_S = 2.0  # s (sim) after a fault's end still counted as its effect
+FAULT_MARGIN_S = 2.0  # s (sim) around a fault's window still counted as its effect (the
+                      # daemons' fault clocks and the plant's differ by a few ticks)
 #: The faults, in turn (``{t}`` is the start, ``{d}`` the duration).
 ROTATION = (
     "frame_loss:{t}:{d}:p=0.3",
@@ -118,7 +119,7 @@ def counter_gaps(bus_log: Path, codec: Any, windows: list[tuple[float, float]]
         if missing == 0:
             continue
         t = float(np.interp(msg.timestamp, wall, sim)) if wall.size else math.nan
-        if any(a <= t <= b + FAULT_MARGIN_S for a, b in windows):
+        if any(a - FAULT_MARGIN_S <= t <= b + FAULT_MARGIN_S for a, b in windows):
             inside[name] += missing
         else:
             outside[name] += missing
@@ -168,7 +169,7 @@ def analyze(report: dict[str, Any], faults: list[str], *, rig: Any, codec: Any,
     off = [(t, state, code) for t, state, code in controller_transitions(run_dir)
            if state != "RUNNING"]
     outside = [(round(t - (cs or 0.0), 2), state, code) for t, state, code in off
-               if not any(a <= t <= b + FAULT_MARGIN_S for a, b in windows)]
+               if not any(a - FAULT_MARGIN_S <= t <= b + FAULT_MARGIN_S for a, b in windows)]
     res["controller_not_running"] = {"in_fault_windows": len(off) - len(outside),
                                      "outside_faults": len(outside),
                                      "first_outside": outside[:5]}

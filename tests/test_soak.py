@@ -47,15 +47,16 @@ def write_log(path: Path, drops: set[int], n: int = 400) -> None:
 
 def test_counter_gaps_split_by_fault_window(tmp_path: Path) -> None:
     log = tmp_path / "bus.log"
-    # Lost: 2 frames at 0.5 s (outside), 3 at 2.0 s (inside the window 1.8..1.9 + margin).
+    # Lost: 2 frames at 0.5 s (outside), 3 at 2.0 s (inside the window 3.0..3.1 widened
+    # by the margin on each side).
     write_log(log, drops={50, 51, 200, 201, 202})
-    r = counter_gaps(log, CODEC, windows=[(1.8, 1.9)])
+    r = counter_gaps(log, CODEC, windows=[(3.0, 3.1)])
     assert r["frames_logged"] == 800 - 5
     assert r["lost_outside_faults"] == {"PlantTemps": 2}
     assert r["lost_outside_faults_total"] == 2
     assert r["gaps_in_fault_windows"] == {"PlantTemps": 3}
     assert r["first_losses_at_s"] == [pytest.approx(0.52, abs=0.011)]
-    assert 1.9 + FAULT_MARGIN_S > 2.02
+    assert 3.0 - FAULT_MARGIN_S < 2.0 and 3.0 - FAULT_MARGIN_S > 0.52
     clean = tmp_path / "clean.log"
     write_log(clean, drops=set())
     assert counter_gaps(clean, CODEC, windows=[])["lost_outside_faults_total"] == 0
