@@ -1,4 +1,4 @@
-"""What ``hil campaign`` and ``hil soak`` share: their common options, and running the
+"""What ``hil campaign``, ``hil soak`` (and ``hil up``) share: their common options, and running the
 whole command inside the UML sandbox where this kernel has no vcan0."""
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ from pathlib import Path
 
 log = logging.getLogger("hil")
 
-SANDBOX_SPEED = 2.0  # the guest's single CPU
+#: Default speed-ups (also ``hil up``'s): the guest has a single emulated CPU.
+SANDBOX_SPEED = 2.0
 NATIVE_SPEED = 10.0
 
 

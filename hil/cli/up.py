@@ -16,12 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 import time
 from pathlib import Path
 
 from hil import PROJECT_ROOT
+from hil.cli._runs import NATIVE_SPEED, SANDBOX_SPEED, in_guest
 from hil.faults import PROCESS_KINDS
 from hil.supervisor import Child
 
@@ -31,8 +31,6 @@ log = logging.getLogger("hil.up")
 #: CPU in the sandbox), the emulator and the controller must win, never the telemetry.
 TELEMETRY_NICE = 10
 MEMORY_WARM_S = 30.0  # wall: RSS growth is also given from this long after a start
-NATIVE_SPEED = 10.0
-SANDBOX_SPEED = 2.0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -184,11 +182,11 @@ def run(args: argparse.Namespace) -> int:
     rig, sc = _validate(args)
     channel = args.channel or rig.bus.channel or "vcan0"
     mode = _bus_mode(args, channel)
-    if mode == "sandbox" and os.environ.get("KILN_HIL_SANDBOX") != "1":
+    if mode == "sandbox" and not in_guest():
         return _in_sandbox(sys.argv[1:] if args is not None else [], args)
 
     if args.speed is None:
-        args.speed = SANDBOX_SPEED if os.environ.get("KILN_HIL_SANDBOX") == "1" else NATIVE_SPEED
+        args.speed = SANDBOX_SPEED if in_guest() else NATIVE_SPEED
     stop = StopFlag().install()
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = args.run_dir or PROJECT_ROOT / "out" / "runs" / f"{stamp}-{sc.name}"
