@@ -62,30 +62,11 @@ def schedule(duration: float, *, every: float = EVERY_S, first: float = FIRST_S,
     return out
 
 
-def _sim_of_wall(bus_log: Path, codec: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(wall, plant sim time) pairs from the PlantClock frames of a candump log."""
-    import can
-
-    from hil.errors import FrameError
-
-    fid = codec.frame_id("PlantClock")
-    wall, sim = [], []
-    for msg in can.LogReader(str(bus_log)):
-        if msg.arbitration_id == fid and not msg.is_extended_id and len(msg.data) == 8:
-            try:
-                d = codec.decode_unchecked(msg)
-            except FrameError:
-                continue
-            if d.crc_ok:
-                wall.append(msg.timestamp)
-                sim.append(float(d.signals["SimTime"]))
-    return np.asarray(wall), np.asarray(sim)
-
-
 def counter_gaps(bus_log: Path, codec: Any, windows: list[tuple[float, float]]
                  ) -> dict[str, Any]:
     """E2E counter gaps per frame in the tap's log, inside and outside ``windows``
-    (plant sim time)."""
+    (plant sim time; the log's kernel timestamps are mapped onto it through the
+    PlantClock frames in the same pass)."""
     import can
 
     from hil.e2e import COUNTER_MODULUS
@@ -93,12 +74,13 @@ def counter_gaps(bus_log: Path, codec: Any, windows: list[tuple[float, float]]
 
     if not bus_log.exists():
         return {"error": "no bus log"}
-    wall, sim = _sim_of_wall(bus_log, codec)
     names = {f.frame_id: f.name for f in codec.frames}  # every DBC frame carries E2E
+    clock = codec.frame_id("PlantClock")
+    wall: list[float] = []
+    sim: list[float] = []
+    gaps: list[tuple[float, str, int]] = []  # (timestamp, frame, frames missing)
     last: dict[int, int] = {}
-    inside, outside = Counter(), Counter()
     frames = 0
-    first_out: list[float] = []
     for msg in can.LogReader(str(bus_log)):
         frames += 1
         name = names.get(msg.arbitration_id)
@@ -110,15 +92,17 @@ def counter_gaps(bus_log: Path, codec: Any, windows: list[tuple[float, float]]
             continue
         if not d.crc_ok:
             continue
-        c = d.counter
+        if msg.arbitration_id == clock:
+            wall.append(msg.timestamp)
+            sim.append(float(d.signals["SimTime"]))
         prev = last.get(msg.arbitration_id)
-        last[msg.arbitration_id] = c
-        if prev is None:
-            continue
-        missing = (c - prev - 1) % COUNTER_MODULUS
-        if missing == 0:
-            continue
-        t = float(np.interp(msg.timestamp, wall, sim)) if wall.size else math.nan
+        last[msg.arbitration_id] = d.counter
+        if prev is not None and (missing := (d.counter - prev - 1) % COUNTER_MODULUS):
+            gaps.append((msg.timestamp, name, missing))
+    inside, outside = Counter(), Counter()
+    first_out: list[float] = []
+    for ts, name, missing in gaps:
+        t = float(np.interp(ts, wall, sim)) if wall else math.nan
         if any(a - FAULT_MARGIN_S <= t <= b + FAULT_MARGIN_S for a, b in windows):
             inside[name] += missing
         else:
