@@ -18,10 +18,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_telemetry import controller_fields, peer_config, plant_fields, start_recorder
+from bench_telemetry import (
+    controller_fields,
+    peer_config,
+    plant_fields,
+    publishers,
+    start_recorder,
+)
 
 from hil.memory import rss_kib
-from hil.telemetry import Telemetry, open_session
+from hil.telemetry import open_session
 
 
 def main() -> None:
@@ -35,10 +41,7 @@ def main() -> None:
         rec = start_recorder(cfg, out, ready, d / "record.log")
         try:
             with open_session(cfg, role="plant") as s:
-                p = Telemetry(s, source="plant", queue_size=65536)
-                c = Telemetry(s, source="controller", queue_size=65536)
-                for t in (p, c):
-                    t.wait_for_subscribers("state", timeout=10)
+                p, c = publishers(s)
                 n, last = int(a.rate * a.seconds), -1
                 t0 = time.perf_counter()
                 for i in range(n):

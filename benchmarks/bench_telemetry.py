@@ -75,16 +75,22 @@ def start_recorder(cfg: Path, out: Path, ready: Path, log: Path) -> subprocess.P
     return rec
 
 
+def publishers(session) -> tuple[Telemetry, Telemetry]:
+    """The rig's two state publishers on ``session``, once the recorder matches them."""
+    plant = Telemetry(session, source="plant", queue_size=65536)
+    ctl = Telemetry(session, source="controller", queue_size=65536)
+    for tel in (plant, ctl):
+        tel.wait_for_subscribers("state", timeout=10)
+    return plant, ctl
+
+
 def run_rate(rate: float, seconds: float, directory: Path) -> dict[str, float]:
     cfg = peer_config(directory)
     out, ready = directory / f"bench-{int(rate)}.rrd", directory / f"ready-{int(rate)}"
     rec = start_recorder(cfg, out, ready, directory / f"record-{int(rate)}.log")
     try:
         with open_session(cfg, role="plant") as session:
-            plant = Telemetry(session, source="plant", queue_size=65536)
-            ctl = Telemetry(session, source="controller", queue_size=65536)
-            for tel in (plant, ctl):
-                tel.wait_for_subscribers("state", timeout=10)
+            plant, ctl = publishers(session)
             n = int(rate * seconds)
             cpu0, spent = cpu_seconds(rec.pid), 0.0
             t0 = time.perf_counter()
