@@ -58,38 +58,33 @@ def assert_refused(tmp_path: Path, out: subprocess.CompletedProcess, file: Path,
     assert not (tmp_path / "run.rrd").exists()
 
 
-@pytest.mark.parametrize(("case", "old", "new", "key", "problem"), [
-    ("section-typo", r"^\[emulator\]", "[emulatr]", "emulatr", r"unknown key \(a typo\?\)"),
-    ("out-of-range", r"^watchdog_timeout_s = .*$", "watchdog_timeout_s = -1",
+#: file kind -> (shipped text, the `hil up` option that takes the file)
+FILES = {"rig": (RIG_TEXT, "--config"), "scenario": (SET2_TEXT, "--scenario")}
+
+
+@pytest.mark.parametrize(("kind", "case", "old", "new", "key", "problem"), [
+    ("rig", "section-typo", r"^\[emulator\]", "[emulatr]", "emulatr",
+     r"unknown key \(a typo\?\)"),
+    ("rig", "out-of-range", r"^watchdog_timeout_s = .*$", "watchdog_timeout_s = -1",
      "emulator.watchdog_timeout_s", r"greater than 0 \(got -1\)"),
-    ("missing-dbc", r"^dbc = .*$", 'dbc = "/nonexistent.dbc"', "bus.dbc",
+    ("rig", "missing-dbc", r"^dbc = .*$", 'dbc = "/nonexistent.dbc"', "bus.dbc",
      r"/nonexistent\.dbc: DBC file not found"),
-])
-def test_broken_rig_file_refused_before_anything_starts(tmp_path: Path, case: str, old: str,
-                                                        new: str, key: str,
-                                                        problem: str) -> None:
-    rig = tmp_path / f"rig-{case}.toml"
-    rig.write_text(edit(RIG_TEXT, old, new))
-    out = hil_up(tmp_path, "--config", str(rig))
-    assert_refused(tmp_path, out, rig, key, problem)
-    print(f"\n{case}: {out.stderr.strip()}")
-
-
-@pytest.mark.parametrize(("case", "old", "new", "key", "problem"), [
-    ("key-typo", r"^phi = ", "phii = ", "design.phii", r"unknown key \(a typo\?\)"),
+    ("scenario", "key-typo", r"^phi = ", "phii = ", "design.phii",
+     r"unknown key \(a typo\?\)"),
     # eps = 1.5 (eq. 37 needs [0, 1]): the check is across the cone section's ramps, so
     # the key named is the section and the message says which ramp.
-    ("out-of-range", r"^(\[design\.cone\.eps\]\nlo = \S+\n)hi = .*$", r"\1hi = 1.5",
-     "design.cone", r"eps must stay in \[0, 1\]"),
+    ("scenario", "out-of-range", r"^(\[design\.cone\.eps\]\nlo = \S+\n)hi = .*$",
+     r"\1hi = 1.5", "design.cone", r"eps must stay in \[0, 1\]"),
 ])
-def test_broken_scenario_refused_before_anything_starts(tmp_path: Path, case: str, old: str,
-                                                        new: str, key: str,
-                                                        problem: str) -> None:
-    sc = tmp_path / f"scenario-{case}.toml"
-    sc.write_text(edit(SET2_TEXT, old, new))
-    out = hil_up(tmp_path, "--scenario", str(sc))
-    assert_refused(tmp_path, out, sc, key, problem)
-    print(f"\n{case}: {out.stderr.strip()}")
+def test_broken_file_refused_before_anything_starts(tmp_path: Path, kind: str, case: str,
+                                                    old: str, new: str, key: str,
+                                                    problem: str) -> None:
+    text, option = FILES[kind]
+    f = tmp_path / f"{kind}-{case}.toml"
+    f.write_text(edit(text, old, new))
+    out = hil_up(tmp_path, option, str(f))
+    assert_refused(tmp_path, out, f, key, problem)
+    print(f"\n{kind} {case}: {out.stderr.strip()}")
 
 
 def test_validation_comes_before_the_bus(tmp_path: Path) -> None:
