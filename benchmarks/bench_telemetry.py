@@ -1,10 +1,10 @@
 """Telemetry -> `hil record` -> .rrd: samples lost, recorder CPU, file size per simulated hour.
 
-    python benchmarks/bench_telemetry.py [--seconds 10] [--rates 100,1000]
+    python benchmarks/bench_telemetry.py [--seconds 10] [--rates 100,1000] [--flush-s 30]
 
-For each rate, two streams (plant/state with 10 fields, controller/state with 21
-fields incl. a list of 4) are published at that rate each, in real time, over
-loopback to a `hil record` subprocess on free ports.  Sim time advances with wall
+For each rate and each recorder --flush-s, two streams (plant/state with 10 fields,
+controller/state with 21 fields incl. a list of 4) are published at that rate each,
+in real time, over loopback to a `hil record` subprocess on free ports.  Sim time advances with wall
 time, so bytes per simulated hour = file size * 3600 / seconds.
 """
 
@@ -62,12 +62,14 @@ def controller_fields(i: int) -> dict[str, object]:
             "feasible": True, "Tf1_cmd": 1e3, "Tf2_cmd": 2e3, "state": 2, "fault": 0}
 
 
-def start_recorder(cfg: Path, out: Path, ready: Path, log: Path) -> subprocess.Popen:
-    """`hil record --out OUT` on the Zenoh config ``cfg``, once it is subscribed."""
+def start_recorder(cfg: Path, out: Path, ready: Path, log: Path,
+                   flush_s: float | None = None) -> subprocess.Popen:
+    """`hil record --out OUT [--flush-s S]` on the Zenoh config ``cfg``, once subscribed."""
     with log.open("w") as err:
         rec = subprocess.Popen([sys.executable, "-c", HIL, "--log-level", "WARNING", "record",
                                 "--out", str(out), "--zenoh", str(cfg), "--ready-file",
-                                str(ready)], stderr=err, env={**os.environ, "CI": "1"})
+                                str(ready), *(["--flush-s", str(flush_s)] if flush_s else [])],
+                               stderr=err, env={**os.environ, "CI": "1"})
     while not ready.exists():
         if rec.poll() is not None:
             raise SystemExit(f"recorder exited with {rec.returncode} (log: {log})")
@@ -84,10 +86,12 @@ def publishers(session) -> tuple[Telemetry, Telemetry]:
     return plant, ctl
 
 
-def run_rate(rate: float, seconds: float, directory: Path) -> dict[str, float]:
+def run_rate(rate: float, seconds: float, directory: Path,
+             flush_s: float | None = None) -> dict[str, float]:
     cfg = peer_config(directory)
-    out, ready = directory / f"bench-{int(rate)}.rrd", directory / f"ready-{int(rate)}"
-    rec = start_recorder(cfg, out, ready, directory / f"record-{int(rate)}.log")
+    tag = f"{int(rate)}-{flush_s}"
+    out, ready = directory / f"bench-{tag}.rrd", directory / f"ready-{tag}"
+    rec = start_recorder(cfg, out, ready, directory / f"record-{tag}.log", flush_s)
     try:
         with open_session(cfg, role="plant") as session:
             plant, ctl = publishers(session)
@@ -116,7 +120,8 @@ def run_rate(rate: float, seconds: float, directory: Path) -> dict[str, float]:
               read_scalars(out, ["/plant/state/dT1", "/controller/state/ref1"]).items()}
     recorded = sum(counts.values())
     return {
-        "rate_hz": rate, "published": 2 * n, "dropped_at_publisher": plant.dropped + ctl.dropped,
+        "rate_hz": rate, "flush_s": flush_s, "published": 2 * n,
+        "dropped_at_publisher": plant.dropped + ctl.dropped,
         "lost": 2 * n - recorded, "recorder_cpu_pct": 100.0 * cpu / seconds,
         "publish_us": 1e6 * spent / (2 * n),
         "rrd_MB_per_sim_hour": out.stat().st_size * 3600.0 / seconds / 1e6,
@@ -128,15 +133,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rates", default="100,1000", help="comma-separated rates in Hz")
+    parser.add_argument("--flush-s", default="30",
+                        help="comma-separated recorder --flush-s values (wall s)")
     args = parser.parse_args()
-    print(f"{'rate':>6} {'published':>9} {'pub drop':>8} {'lost':>6} {'rec CPU':>8} "
+    print(f"{'rate':>6} {'flush':>6} {'published':>9} {'pub drop':>8} {'lost':>6} {'rec CPU':>8} "
           f"{'publish':>9} {'rrd/sim h':>10} {'rc':>3}")
     with tempfile.TemporaryDirectory() as tmp:
         for rate in (float(r) for r in args.rates.split(",")):
-            r = run_rate(rate, args.seconds, Path(tmp))
-            print(f"{r['rate_hz']:>5.0f}Hz {r['published']:>9} {r['dropped_at_publisher']:>8} "
-                  f"{r['lost']:>6} {r['recorder_cpu_pct']:>7.1f}% {r['publish_us']:>7.1f}us "
-                  f"{r['rrd_MB_per_sim_hour']:>8.1f}MB {r['recorder_rc']:>3}", flush=True)
+            for flush_s in (float(f) for f in args.flush_s.split(",")):
+                r = run_rate(rate, args.seconds, Path(tmp), flush_s)
+                print(f"{r['rate_hz']:>5.0f}Hz {flush_s:>5g}s {r['published']:>9} "
+                      f"{r['dropped_at_publisher']:>8} {r['lost']:>6} "
+                      f"{r['recorder_cpu_pct']:>7.1f}% {r['publish_us']:>7.1f}us "
+                      f"{r['rrd_MB_per_sim_hour']:>8.1f}MB {r['recorder_rc']:>3}", flush=True)
 
 
 if __name__ == "__main__":

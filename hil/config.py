@@ -213,6 +213,10 @@ class TelemetrySection(_Strict):
     queue_size: Annotated[int, Field(ge=16, le=1_000_000)] = 4096
     # wall: at start, wait this long at most for a subscriber (the recorder) to match
     subscriber_wait_s: Annotated[float, Field(ge=0, le=60, allow_inf_nan=False)] = 5.0
+    # wall: the recorder writes each entity's samples at least this often (a killed
+    # recorder loses up to this much); shorter makes more, smaller chunks: a larger file
+    # and a recorder whose memory grows faster (the .rrd footer indexes every chunk)
+    record_flush_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)] = 30.0
 
 
 class Rig(_Strict):

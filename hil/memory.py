@@ -48,6 +48,7 @@ class Series:
             "rss_peak_MiB": round(max(k for _, k in self.samples) * mib, 2),
             "growth_MiB": round((last - first) * mib, 2)}
         if warm is not None:
+            out["warm_s"] = warm_s
             out["rss_warm_MiB"] = round(warm * mib, 2)
             out["growth_after_warm_MiB"] = round((last - warm) * mib, 2)
         return out

@@ -4,8 +4,12 @@ Every numeric field ``f`` of ``kiln-hil/<rig>/<source>/<stream>`` becomes the
 scalar entity ``/<source>/<stream>/<f>`` (list fields: ``/<f>/<i>``; strings:
 a text log at ``/<source>/<stream>/<f>``); ``<source>/events`` becomes the text
 log ``/<source>/events``.  Time is the ``sim_time`` timeline (duration, seconds).
-Samples are buffered per entity and written with ``send_columns``.  ``seq`` gaps
-are counted as lost samples; malformed payloads are skipped and counted.
+Samples are buffered per entity and written with ``send_columns``, one chunk per
+entity every ``flush_s`` (or ``chunk_rows`` rows): the .rrd encoder indexes every chunk
+it writes for the file's footer and keeps that index in memory to the end, so the
+chunk count sets how the recorder's memory grows over a run (and much of the file
+size).  ``seq`` gaps are counted as lost samples; malformed payloads are skipped and
+counted.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ import logging
 import math
 import threading
 import time
+import zlib
+from array import array
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -33,6 +39,11 @@ log = logging.getLogger(__name__)
 SIM_TIME = "sim_time"
 APPLICATION_ID = "kiln-hil"
 RECORDER_EVENTS = "/recorder/events"
+#: wall s: how long samples wait at most before they are written (what a SIGKILL loses)
+DEFAULT_FLUSH_S = 30.0
+LIVE_FLUSH_S = 1.0  # with a live viewer: it should follow the run
+CHUNK_ROWS = 4096  # a column this long is written at once (rerun's own batcher's default)
+_FLUSH_CHECK_S = 0.5
 
 
 class MalformedSample(ValueError):
@@ -127,13 +138,38 @@ def event_text(fields: dict[str, object]) -> tuple[str, str]:
 
 
 class _Column:
-    __slots__ = ("kind", "levels", "times", "values")
+    """One entity's buffered rows (scalars as packed doubles: 8 bytes a value)."""
 
-    def __init__(self, kind: str) -> None:
+    __slots__ = ("kind", "lead", "levels", "since", "times", "values")
+
+    def __init__(self, kind: str, lead: float = 0.0) -> None:
         self.kind = kind  # "scalar" or "text"
-        self.times: list[float] = []
-        self.values: list[Any] = []
-        self.levels: list[str] = []
+        # The first chunk goes out early by this fraction of the wait, so that the
+        # entities' chunks are spread over the period rather than all written at once.
+        self.lead = lead
+        self._reset()
+
+    def _reset(self) -> None:
+        self.times = array("d")
+        self.values: array | list[str] = array("d") if self.kind == "scalar" else []
+        self.levels = []
+        self.since = math.inf  # monotonic time of the oldest buffered row
+
+    def append(self, now: float, t: float, v: Value, level: str = "INFO") -> None:
+        if not self.times:
+            self.since = now
+        self.times.append(t)
+        self.values.append(v)  # type: ignore[arg-type]  # str only in a text column
+        if self.kind == "text":
+            self.levels.append(level)
+
+    def take(self) -> tuple[array, array | list[str], list[str]]:
+        """The buffered rows, leaving the column empty (new buffers: the old ones may
+        still back the arrays handed to rerun)."""
+        out = (self.times, self.values, self.levels)
+        self._reset()
+        self.lead = 0.0
+        return out
 
 
 class _RateLimited:
@@ -161,11 +197,15 @@ class Recorder:
     ``pump``, ``flush`` and ``finish`` run on the recorder's own thread.
     """
 
-    def __init__(self, rec: rr.RecordingStream, *, rig: str, max_pending: int = 1_000_000) -> None:
+    def __init__(self, rec: rr.RecordingStream, *, rig: str, max_pending: int = 1_000_000,
+                 chunk_rows: int = CHUNK_ROWS, clock: Callable[[], float] = time.monotonic,
+                 ) -> None:
         self.rec = rec
+        self.clock = clock
         self.rig = rig
         self.stats = RecorderStats()
         self.max_pending = max_pending
+        self.chunk_rows = chunk_rows
         self._pending: deque[tuple[str, bytes]] = deque()
         self._presence: deque[tuple[str, bool]] = deque()
         self._columns: dict[str, _Column] = {}
@@ -204,18 +244,24 @@ class Recorder:
             self._presence_event(key, alive=alive)
         return n
 
-    def flush(self) -> None:
-        """Send every buffered column to the recording stream."""
+    def flush(self, max_age: float = 0.0) -> int:
+        """Send buffered columns to the recording stream, one chunk each: those whose
+        oldest row has waited ``max_age`` s (wall) and those of ``chunk_rows`` rows;
+        ``max_age`` 0 sends all.  Returns how many were sent."""
+        now, sent = self.clock(), 0
         for path, col in self._columns.items():
-            if not col.times:
+            n = len(col.times)
+            if not n or (n < self.chunk_rows and now - col.since < max_age * (1.0 - col.lead)):
                 continue
-            index = [rr.TimeColumn(SIM_TIME, duration=np.asarray(col.times))]
+            times, values, levels = col.take()
+            index = [rr.TimeColumn(SIM_TIME, duration=np.frombuffer(times, dtype=np.float64))]
             if col.kind == "scalar":
-                data = rr.Scalars.columns(scalars=np.asarray(col.values, dtype=np.float64))
+                data = rr.Scalars.columns(scalars=np.frombuffer(values, dtype=np.float64))
             else:
-                data = rr.TextLog.columns(text=col.values, level=col.levels)
+                data = rr.TextLog.columns(text=values, level=levels)
             self.rec.send_columns(path, indexes=index, columns=data)
-            col.times, col.values, col.levels = [], [], []
+            sent += 1
+        return sent
 
     def finish(self) -> RecorderStats:
         """Final pump and flush; stores the counters as the ``recorder`` property."""
@@ -254,12 +300,10 @@ class Recorder:
             return
         self._count_seq(key, seq)
         self._last_t[source] = t
+        now = self.clock()
         for path, v in rows:
             col = self._column(path, "text" if isinstance(v, str) else "scalar")
-            col.times.append(t)
-            col.values.append(v)
-            if col.kind == "text":
-                col.levels.append(levels[0] if levels else "INFO")
+            col.append(now, t, v, levels[0] if levels else "INFO")
             self.stats.samples[path] = self.stats.samples.get(path, 0) + 1
         self.stats.recorded += 1
 
@@ -281,7 +325,7 @@ class Recorder:
     def _column(self, path: str, kind: str) -> _Column:
         col = self._columns.get(path)
         if col is None:
-            col = self._columns[path] = _Column(kind)
+            col = self._columns[path] = _Column(kind, lead=zlib.crc32(path.encode()) / 2**32)
             if kind == "scalar":
                 self.rec.log(path, series_style(path), static=True)
         return col
@@ -311,10 +355,9 @@ class Recorder:
         what = "joined" if alive else "left"
         log.info("recorder: publisher %s %s", source, what)
         t = self._last_t.get(source, max(self._last_t.values(), default=0.0))
-        col = self._column(RECORDER_EVENTS, "text")
-        col.times.append(t)
-        col.values.append(f"publisher {source} {what}")
-        col.levels.append("INFO" if alive else "WARN")
+        self._column(RECORDER_EVENTS, "text").append(self.clock(), t,
+                                                     f"publisher {source} {what}",
+                                                     "INFO" if alive else "WARN")
 
 
 # --------------------------------------------------------------------------- layout
@@ -413,12 +456,14 @@ def open_recording(out: Path, *, extra_sinks: Iterable[Any] = ()) -> rr.Recordin
 
 def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
                  stop: threading.Event, on_ready: Callable[[], None] | None = None,
-                 flush_interval: float = 1.0) -> RecorderStats:
+                 flush_s: float = DEFAULT_FLUSH_S) -> RecorderStats:
     """Record ``kiln-hil/<rig>/**`` into ``rec`` until ``stop`` is set; returns the counters.
 
-    Buffers are written (to the stream and through to disk) every ``flush_interval``
-    s and at once when a publisher's liveliness token vanishes.  Longer intervals
-    give larger chunks and smaller files (see docs/telemetry.md).
+    Each entity's samples are written (to the stream and through to disk) once the
+    oldest has waited ``flush_s`` s or there are ``CHUNK_ROWS`` of them, and all at
+    once when a publisher's liveliness token vanishes.  Longer waits give fewer,
+    larger chunks: smaller files and less memory (see docs/telemetry.md); a recorder
+    that is killed loses up to ``flush_s`` s.
     """
     recorder = Recorder(rec, rig=rig)
 
@@ -436,15 +481,19 @@ def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
         log.info("recorder ready (subscribed to %s)", rig_selector(rig))
         if on_ready is not None:
             on_ready()
-        next_flush = time.monotonic() + flush_interval
+        next_check = time.monotonic() + _FLUSH_CHECK_S
         while not stop.is_set():
             stop.wait(0.02)
             recorder.pump()
-            if recorder.vanished.is_set() or time.monotonic() >= next_flush:
+            sent = 0
+            if recorder.vanished.is_set():
                 recorder.vanished.clear()
-                recorder.flush()
+                sent = recorder.flush()
+            elif time.monotonic() >= next_check:
+                sent = recorder.flush(max_age=flush_s)
+                next_check = time.monotonic() + min(_FLUSH_CHECK_S, flush_s)
+            if sent:
                 _flush_sinks(rec, recorder, timeout=5.0)
-                next_flush = time.monotonic() + flush_interval
     finally:
         for s in (sub, token_sub):
             try:

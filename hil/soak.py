@@ -171,6 +171,8 @@ def analyze(report: dict[str, Any], faults: list[str], *, rig: Any, codec: Any,
 
 def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
     """The soak report."""
+    warm_s = next((s["warm_s"] for series in (res.get("memory") or {}).values()
+                   for s in series if "warm_s" in s), 30.0)  # 30: runs before it was stored
     lines = [f"# Soak run: {meta['scenario']}, {meta['duration_s']:g} s simulated at "
              f"{meta['speed']:g}x", "",
              f"Run {meta['date']} by `{meta['command']}` ({meta['where']}); "
@@ -180,7 +182,8 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
              f"{res['wall_s']:.0f} s.  Verdict: "
              f"**{'PASS' if not res['violations'] else 'FAIL'}**.", "",
              "## Resident memory (MiB)", "",
-             "| process | start | after 30 s | end | peak | growth | growth after 30 s |",
+             f"| process | start | after {warm_s:g} s | end | peak | growth | "
+             f"growth after {warm_s:g} s |",
              "|---|---|---|---|---|---|---|"]
     for name, series in (res.get("memory") or {}).items():
         for s in series:

@@ -25,13 +25,14 @@ echo "== ruff"
 
 echo "== host tests"
 # The sandbox's own tests need linux.uml, which bootstrap installs: missing, they fail.
-KILN_HIL_REQUIRE_SANDBOX=1 run_pytest .venv/bin/python -m pytest -m "not vcan" -q "$@"
+KILN_HIL_REQUIRE_SANDBOX=1 run_pytest .venv/bin/python -m pytest -m "not vcan" -q \
+    --durations=5 "$@"
 
 echo "== vcan tests"
 if [[ -e /sys/class/net/vcan0 ]]; then
-    KILN_HIL_REQUIRE_VCAN=1 run_pytest .venv/bin/python -m pytest -m vcan -q "$@"
+    KILN_HIL_REQUIRE_VCAN=1 run_pytest .venv/bin/python -m pytest -m vcan -q --durations=10 "$@"
 else
     echo "(no vcan0 on this kernel: running them inside the UML sandbox)"
     run_pytest .venv/bin/hil sandbox --timeout 1500 -- \
-        .venv/bin/python -m pytest -m vcan -q -p no:cacheprovider "$@"
+        .venv/bin/python -m pytest -m vcan -q -p no:cacheprovider --durations=10 "$@"
 fi

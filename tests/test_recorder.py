@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import zlib
 from pathlib import Path
 
 import pytest
@@ -122,6 +123,54 @@ def test_recorder_counts_gaps_restarts_and_malformed(tmp_path: Path) -> None:
     assert (stats.missed_at_start, stats.lost, stats.restarts) == (3, 1, 1)
     assert stats.samples == {"/plant/state/dT1": 6, "/controller/events": 1}
     verify(tmp_path / "unit.rrd")
+
+
+class _Sent:
+    """A stand-in recording stream that keeps what the recorder sends."""
+
+    def __init__(self) -> None:
+        self.chunks: list[tuple[str, int]] = []  # (entity, rows)
+
+    def send_columns(self, path: str, *, indexes: list, columns: object) -> None:
+        self.chunks.append((path, len(indexes[0].as_arrow_array())))
+
+    def log(self, *args: object, **kwargs: object) -> None:
+        pass
+
+
+def test_flush_writes_a_column_once_it_waited_flush_s_or_is_chunk_rows_long() -> None:
+    now = [100.0]
+    sent = _Sent()
+    r = Recorder(sent, rig="kiln", chunk_rows=50, clock=lambda: now[0])  # type: ignore[arg-type]
+    plant, ctl = "kiln-hil/kiln/plant/state", "kiln-hil/kiln/controller/state"
+
+    def put(key: str, seq: int, t: float, **fields: float) -> None:
+        r.on_sample(key, json.dumps({"t": t, "seq": seq, **fields}).encode())
+        r.pump()
+
+    put(ctl, 0, 0.0, k1=1.0)
+    for i in range(60):  # the plant: 60 rows in 0.6 s
+        now[0] = 100.0 + i * 0.01
+        put(plant, i, i * 0.01, dT1=float(i))
+    assert r.flush(max_age=30.0) == 1  # the plant reached chunk_rows; the controller waits
+    assert sent.chunks == [("/plant/state/dT1", 60)]
+    # An entity's first chunk goes out early by a fixed fraction of the wait (from a
+    # hash of its path), so that the entities do not all write at the same moment ...
+    lead = zlib.crc32(b"/controller/state/k1") / 2**32
+    now[0] = 100.0 + 30.0 * (1.0 - lead) - 0.01
+    assert r.flush(max_age=30.0) == 0
+    now[0] += 0.01
+    assert r.flush(max_age=30.0) == 1 and sent.chunks[-1] == ("/controller/state/k1", 1)
+    # ... and every later one after the whole wait.
+    now[0] = 200.0
+    put(ctl, 1, 1.0, k1=1.0)
+    now[0] = 229.99
+    assert r.flush(max_age=30.0) == 0
+    now[0] = 230.0
+    assert r.flush(max_age=30.0) == 1 and sent.chunks[-1] == ("/controller/state/k1", 1)
+    put(plant, 60, 0.6, dT1=1.0)
+    assert r.flush() == 1 and sent.chunks[-1] == ("/plant/state/dT1", 1)  # max_age 0: all
+    assert r.flush() == 0
 
 
 # --------------------------------------------------------------------------- end to end

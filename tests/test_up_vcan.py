@@ -635,6 +635,9 @@ def publishing(role: str, tmp: Path, *args: str, trace: bool = False
         d.cleanup()
 
 
+KILLED_RECORDER_FLUSH_S = 1.0  # wall: what the killed recorder loses at most
+
+
 def start_recorder(tmp: Path, out: Path, *, standby: bool = False) -> rigproc.Daemon:
     """`hil record --out OUT --rig kiln` as a rigproc.Daemon (ready once subscribed);
     ``standby``: warm, waiting for SIGUSR1 (see :func:`release`)."""
@@ -642,7 +645,7 @@ def start_recorder(tmp: Path, out: Path, *, standby: bool = False) -> rigproc.Da
     wd.mkdir(parents=True)
     argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", "record", "--out",
             str(out), "--rig", RIG.rig.name, "--ready-file", str(wd / "ready"),
-            *(["--standby"] if standby else [])]
+            "--flush-s", str(KILLED_RECORDER_FLUSH_S), *(["--standby"] if standby else [])]
     return rigproc.Daemon("recorder", wd, argv, trace=False)
 
 
@@ -823,7 +826,7 @@ def test_restarted_recorder_resumes_recording(kill_run: KillRun, tmp_path: Path)
     tp = d["/plant/state/dT1"][0]
     tc, st = d["/controller/state/state"]
     end = k.trace["control_start"] + SPAN5
-    # The killed file: no footer, but what was flushed (every 1 s) is there.
+    # The killed file: no footer, but what was flushed (every --flush-s) is there.
     fixed = tmp_path / "first-fixed.rrd"
     opt = subprocess.run([str(RERUN), "rrd", "optimize", str(k.rec1), "-o", str(fixed)],
                          capture_output=True, text=True, env=ENV, timeout=300)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import logging
+import math
 import os
 import shutil
 import signal
@@ -34,11 +35,25 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="Zenoh JSON5 config (default: config/zenoh-peer.json5)")
     p.add_argument("--ready-file", type=Path, default=None, metavar="PATH",
                    help="write this file once subscribed (removed on exit)")
+    p.add_argument("--flush-s", type=_positive, default=None, metavar="S",
+                   help="write each entity's samples at least every S wall seconds (what a "
+                   "killed recorder loses; shorter: a larger file and faster-growing memory; "
+                   "default 30, 1 with --live)")
     p.add_argument("--standby", action="store_true",
                    help="load everything, then wait for SIGUSR1 before opening the Zenoh "
                    "session and the file (a warm replacement for a recorder that is killed: "
                    "its Python start-up is seconds on a busy machine)")
     p.set_defaults(func=run)
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"not a positive number of seconds: {text!r}")
+    return v
 
 
 def _free_port() -> int:
@@ -120,7 +135,7 @@ class LiveViewer:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.recorder import open_recording, run_recorder
+    from hil.recorder import DEFAULT_FLUSH_S, LIVE_FLUSH_S, open_recording, run_recorder
     from hil.telemetry import DEFAULT_RIG, open_session
 
     stop = threading.Event()
@@ -155,7 +170,9 @@ def run(args: argparse.Namespace) -> int:
             if viewer.url:
                 print(f"live web viewer: {viewer.url}", flush=True)
         rec = open_recording(args.out, extra_sinks=[viewer.sink] if viewer else [])
-        stats = run_recorder(session, rec=rec, rig=rig, stop=stop, on_ready=ready)
+        flush_s = args.flush_s or (LIVE_FLUSH_S if args.live else DEFAULT_FLUSH_S)
+        stats = run_recorder(session, rec=rec, rig=rig, stop=stop, on_ready=ready,
+                             flush_s=flush_s)
     finally:
         session.close()
         if viewer is not None:

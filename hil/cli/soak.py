@@ -4,7 +4,7 @@ One ``hil up --bus native --record --tap`` run of paper-set2 for --duration
 simulated seconds, with a fault (in turn: frame loss, sensor noise, delay,
 actuator gain, corruption, sensor offset, a step in c, duplicates, a silent bus,
 a door opened) every --every seconds.  Reports the resident memory of each
-process at the start, after 30 s and at the end, the overruns, the CAN frames
+process at the start, after a minute and at the end, the overruns, the CAN frames
 and telemetry samples lost, and the plant's safety.  Writes DIR/soak.md and
 DIR/soak.json; exits 1 when a safety property is violated.  Without vcan on this
 kernel it runs inside the UML sandbox (at --speed 2).

@@ -30,7 +30,9 @@ log = logging.getLogger("hil.up")
 #: The recorder and the tap run at this lower priority: when CPU is short (one emulated
 #: CPU in the sandbox), the emulator and the controller must win, never the telemetry.
 TELEMETRY_NICE = 10
-MEMORY_WARM_S = 30.0  # wall: RSS growth is also given from this long after a start
+#: wall: RSS growth is also given from this long after a start: past the recorder's first
+#: writes of every entity (telemetry.record_flush_s, 30 s) and their one-time allocations
+MEMORY_WARM_S = 60.0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -217,6 +219,7 @@ def run(args: argparse.Namespace) -> int:
             r = Child("recorder", [*py, "record", "--out", str(rec), "--rig", rig.rig.name,
                                    "--zenoh", str(zenoh_config_path(rig)),
                                    "--ready-file", str(run_dir / "recorder.ready"),
+                                   "--flush-s", str(record_flush_s(rig, live=args.live)),
                                    *(["--live"] if args.live else [])], run_dir,
                       nice=TELEMETRY_NICE)
             sup.start(r, ready_timeout=ready_timeout)
@@ -324,6 +327,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {failure}", file=sys.stderr)
         return stop.exit_code or 1
     return 0
+
+
+def record_flush_s(rig, *, live: bool) -> float:
+    """The recorder's ``--flush-s``: the rig file's, at most 1 s with a live viewer."""
+    from hil.recorder import LIVE_FLUSH_S
+
+    s = rig.telemetry.record_flush_s
+    return min(s, LIVE_FLUSH_S) if live else s
 
 
 def _scenario_path(name_or_path: str) -> Path:
