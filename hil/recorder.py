@@ -62,6 +62,7 @@ class RecorderStats:
     missed_at_start: int = 0
     restarts: int = 0
     sink_errors: int = 0  # the .rrd (or a live sink) could not be written
+    flush_timeouts: int = 0  # the sink's writer was behind: still writing, nothing lost
     samples: dict[str, int] = field(default_factory=dict)  # per entity path
 
     def summary(self) -> dict[str, int]:
@@ -510,5 +511,11 @@ def _flush_sinks(rec: rr.RecordingStream, recorder: Recorder, *, timeout: float)
     try:
         rec.flush(timeout_sec=timeout)
     except RuntimeError as exc:  # rerun reports a failed sink (disk full, ...) this way
+        if "timed out" in str(exc).lower():
+            # Not a failure: the writer thread is behind (a starved CPU) and goes on.
+            recorder.stats.flush_timeouts += 1
+            recorder.say("flush-timeout", logging.WARNING, "recorder: the recording's writer "
+                         "is behind (not flushed within %.0f s); it goes on writing", timeout)
+            return
         recorder.stats.sink_errors += 1
         recorder.say("sink", logging.ERROR, "recorder: writing the recording failed: %s", exc)

@@ -17,7 +17,14 @@ from pathlib import Path
 import pytest
 
 from hil import CONFIG_DIR
-from hil.recorder import MalformedSample, Recorder, flatten_fields, open_recording, parse_sample
+from hil.recorder import (
+    MalformedSample,
+    Recorder,
+    _flush_sinks,
+    flatten_fields,
+    open_recording,
+    parse_sample,
+)
 from hil.review import read_scalars
 from hil.telemetry import ROLES, Telemetry, open_session
 
@@ -171,6 +178,20 @@ def test_flush_writes_a_column_once_it_waited_flush_s_or_is_chunk_rows_long() ->
     put(plant, 60, 0.6, dT1=1.0)
     assert r.flush() == 1 and sent.chunks[-1] == ("/plant/state/dT1", 1)  # max_age 0: all
     assert r.flush() == 0
+
+
+@pytest.mark.parametrize(("error", "timeouts", "errors"), [
+    ("Flush timed out - not all log messages were sent", 1, 0),  # rerun 0.41's words
+    ("failed to write: No space left on device (os error 28)", 0, 1),
+])
+def test_a_flush_timeout_is_not_a_sink_error(error: str, timeouts: int, errors: int) -> None:
+    class Failing(_Sent):
+        def flush(self, timeout_sec: float) -> None:
+            raise RuntimeError(error)
+
+    r = Recorder(Failing(), rig="kiln")  # type: ignore[arg-type]
+    _flush_sinks(r.rec, r, timeout=5.0)
+    assert (r.stats.flush_timeouts, r.stats.sink_errors) == (timeouts, errors)
 
 
 # --------------------------------------------------------------------------- end to end
