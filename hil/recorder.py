@@ -247,8 +247,9 @@ class Recorder:
 
     def flush(self, max_age: float = 0.0) -> int:
         """Send buffered columns to the recording stream, one chunk each: those whose
-        oldest row has waited ``max_age`` s (wall) and those of ``chunk_rows`` rows;
-        ``max_age`` 0 sends all.  Returns how many were sent."""
+        oldest row has waited ``max_age`` s (wall; an entity's first chunk its lead
+        earlier) and those of ``chunk_rows`` rows; ``max_age`` 0 sends all.  Returns
+        how many were sent."""
         now, sent = self.clock(), 0
         for path, col in self._columns.items():
             n = len(col.times)

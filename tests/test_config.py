@@ -227,3 +227,20 @@ def test_random_bad_documents_raise_config_error(tmp_path, doc):
     with pytest.raises(ConfigError) as ei:
         load_scenario_file(p)
     assert str(p) in str(ei.value)
+
+
+@pytest.mark.parametrize("value", [0, -1.0, 1e9, "soon"])
+def test_record_flush_s_out_of_range_is_named(tmp_path, value):
+    p = write(tmp_path, {"telemetry": {"record_flush_s": value}}, "rig.toml")
+    with pytest.raises(ConfigError) as ei:
+        load_rig(p)
+    assert str(p) in str(ei.value) and "telemetry.record_flush_s" in str(ei.value)
+
+
+def test_hil_up_gives_the_recorder_the_rig_files_flush_or_1_s_live(tmp_path):
+    from hil.cli.up import record_flush_s
+
+    rig = load_rig(write(tmp_path, {"telemetry": {"record_flush_s": 12.5}}, "rig.toml"))
+    assert record_flush_s(rig, live=False) == 12.5
+    assert record_flush_s(rig, live=True) == 1.0
+    assert record_flush_s(load_rig(), live=False) == 30.0

@@ -19,11 +19,15 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil import PROJECT_ROOT
 from hil.cli._runs import NATIVE_SPEED, SANDBOX_SPEED, in_guest
 from hil.faults import PROCESS_KINDS
 from hil.supervisor import Child
+
+if TYPE_CHECKING:
+    from hil.config import Rig
 
 log = logging.getLogger("hil.up")
 
@@ -329,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def record_flush_s(rig, *, live: bool) -> float:
+def record_flush_s(rig: Rig, *, live: bool) -> float:
     """The recorder's ``--flush-s``: the rig file's, at most 1 s with a live viewer."""
     from hil.recorder import LIVE_FLUSH_S
 
