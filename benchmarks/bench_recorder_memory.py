@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_telemetry import (
     controller_fields,
+    paced,
     peer_config,
     plant_fields,
     publishers,
@@ -54,10 +55,7 @@ def run_one(rate: float, seconds: float, flush_s: float, d: Path) -> dict[str, f
             p, c = publishers(s)
             n, last = int(rate * seconds), -1
             t0 = time.perf_counter()
-            for i in range(n):
-                delay = t0 + i / rate - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
+            for i in paced(rate, n):
                 p.publish("state", i / rate, **plant_fields(i))
                 c.publish("state", i / rate, **controller_fields(i))
                 k = int((time.perf_counter() - t0) // 15)

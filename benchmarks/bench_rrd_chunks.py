@@ -24,11 +24,8 @@ CHILD = r"""
 import json, os, sys
 import numpy as np
 import rerun as rr
+from hil.memory import rss_kib
 entities, rows, per_chunk, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
-
-def rss_kib():
-    with open("/proc/self/status") as fh:
-        return next(int(l.split()[1]) for l in fh if l.startswith("VmRSS"))
 
 rec = rr.RecordingStream("kiln-hil-bench")
 rec.set_sinks(rr.FileSink(out))
@@ -43,8 +40,8 @@ for k in range(flushes):
                          columns=rr.Scalars.columns(scalars=np.sin(times)))
     rec.flush(timeout_sec=30)
     if first is None:
-        first = rss_kib()
-last = rss_kib()
+        first = rss_kib(os.getpid())
+last = rss_kib(os.getpid())
 rec.disconnect()
 print(json.dumps({"chunks": flushes * entities, "rows": flushes * entities * per_chunk,
                   "growth_kib": last - first, "bytes": os.path.getsize(out)}))

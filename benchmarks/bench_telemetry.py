@@ -86,6 +86,16 @@ def publishers(session) -> tuple[Telemetry, Telemetry]:
     return plant, ctl
 
 
+def paced(rate: float, n: int):
+    """0 .. n-1, each yielded at its due time ``i / rate`` s after the first (real time)."""
+    t0 = time.perf_counter()
+    for i in range(n):
+        delay = t0 + i / rate - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        yield i
+
+
 def run_rate(rate: float, seconds: float, directory: Path,
              flush_s: float | None = None) -> dict[str, float]:
     cfg = peer_config(directory)
@@ -97,12 +107,7 @@ def run_rate(rate: float, seconds: float, directory: Path,
             plant, ctl = publishers(session)
             n = int(rate * seconds)
             cpu0, spent = cpu_seconds(rec.pid), 0.0
-            t0 = time.perf_counter()
-            for i in range(n):
-                due = t0 + i / rate
-                delay = due - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
+            for i in paced(rate, n):
                 c0 = time.perf_counter()
                 plant.publish("state", i / rate, **plant_fields(i))
                 ctl.publish("state", i / rate, **controller_fields(i))
