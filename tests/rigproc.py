@@ -240,9 +240,12 @@ class BusRecorder:
                     pytrace=False)
 
 
-def trace_metrics(tr: dict[str, Any], scenario: str, span: float) -> dict[str, Any]:
-    """compute_metrics over [control_start, control_start + span] of the emulator trace,
-    the references rebuilt from the scenario on the controlled time axis."""
+def trace_metrics(tr: dict[str, Any], scenario: str, span: float, *,
+                  origin: float | None = None) -> dict[str, Any]:
+    """compute_metrics over [origin, origin + span] of the emulator trace, the references
+    rebuilt from the scenario on that time axis.  ``origin`` is the controller's scenario
+    origin (its summary's ``t0``, see :func:`control_end`) where the test has it, else
+    the emulator's control_start."""
     import numpy as np
 
     from hil import build
@@ -250,7 +253,7 @@ def trace_metrics(tr: dict[str, Any], scenario: str, span: float) -> dict[str, A
     from hil.metrics import compute_metrics
 
     sc = load_scenario(scenario)
-    cs = tr["control_start"]
+    cs = tr["control_start"] if origin is None else origin
     sel = (tr["t"] >= cs - 1e-9) & (tr["t"] <= cs + span + 1e-9)
     t = tr["t"][sel] - cs
     refs = build.References.of(sc)
@@ -271,7 +274,25 @@ def offline_metrics(scenario: str, duration: float) -> dict[str, Any]:
     return simulate(sc).metrics
 
 
-#: How far the emulator's trace may end short of control_start + duration: the
-#: controller stops on its own scenario origin, which can lead the emulator's
-#: control_start by up to two 10 ms ticks, and the emulator is stopped right after.
-TRACE_END_SLACK_S = 0.02
+#: How far the emulator's trace may end short of where the controller stopped: one of
+#: its 10 ms ticks (the emulator is stopped after the controller has exited).
+TRACE_END_SLACK_S = 0.01
+
+
+def control_origin(ctl_summary: dict[str, Any]) -> float:
+    """The controller's scenario origin on the plant's clock (its summary's ``t0``)."""
+    t0 = ctl_summary.get("t0")
+    if t0 is None:
+        raise AssertionError(f"the controller never controlled (t0 is None): {ctl_summary}")
+    return float(t0)
+
+
+def control_end(ctl_summary: dict[str, Any], duration: float) -> float:
+    """Where a ``--duration`` controller stopped, on the plant's clock: its own scenario
+    origin (its first controlled cycle) plus the duration.  The emulator's control_start
+    is the tick that first applied a command, which lags that origin by the command's
+    way over the bus and the emulator's next tick: 10-20 ms on a quiet guest, 100 ms
+    with 15 % of the ticks skipped, 0.76 s when the emulator stalled right after its
+    tick 0 -- so control_start + duration can lie past the controller's stop, where the
+    plant's watchdog cuts the heat."""
+    return control_origin(ctl_summary) + duration

@@ -43,8 +43,8 @@ SENSOR_STALE = 1  # FaultCode
 # HIL vs offline (simulate(), duration 80 s, delay_samples=1), and why these bounds:
 # the bus quantises dT to 1 mK; the controller's phase against the plant's tick is
 # random (a command lands at the next tick, 0..1 sample late on top of the one-sample
-# delay the offline model has, plus up to ~2 ticks between the controller's scenario
-# origin and the emulator's control_start); on the shared single-CPU machine the odd
+# delay the offline model has; the metrics are taken on the controller's own scenario
+# origin, not the emulator's control_start, which lags it); on the shared single-CPU machine the odd
 # overrun holds a command one tick longer.  Each of these moves the 150 K step by
 # milliseconds, so: rise time within 0.5 s (offline 18.6 s), ΔT2 deviation within
 # 50 mK of the offline one (offline 3-4 mK; 1 mK quantisation feeds straight into
@@ -60,8 +60,10 @@ HEAT_TOL = 0.02
 Recorder = rigproc.BusRecorder
 
 
-def hil_metrics(tr: dict[str, Any], sc_name: str, span: float = DURATION) -> dict[str, Any]:
-    return rigproc.trace_metrics(tr, sc_name, span)
+def hil_metrics(tr: dict[str, Any], cs: dict[str, Any], sc_name: str,
+                span: float = DURATION) -> dict[str, Any]:
+    """The closed loop's metrics on the controller's own time axis (its scenario origin)."""
+    return rigproc.trace_metrics(tr, sc_name, span, origin=rigproc.control_origin(cs))
 
 
 def offline_metrics(sc_name: str) -> dict[str, Any]:
@@ -101,14 +103,15 @@ def test_closed_loop_matches_the_offline_model(tmp_path: Path, vcan_channel: str
                                                scenario: str) -> None:
     tr, es, cs = closed_loop(tmp_path, vcan_channel, scenario)
     assert cs["state"] == "SAFE"  # said so on the bus at its clean stop
-    assert tr["t"][-1] >= tr["control_start"] + DURATION - rigproc.TRACE_END_SLACK_S, \
-        "emulator stopped too early"
+    end = rigproc.control_end(cs, DURATION)
+    assert tr["t"][-1] >= end - rigproc.TRACE_END_SLACK_S, \
+        f"emulator stopped too early: trace ends at {tr['t'][-1]:.2f} s, the controller " \
+        f"stopped at {end:.2f} s (control_start {tr['control_start']:.2f} s)"
     # Running throughout the controlled window (after the controller's clean stop the
     # plant's watchdog may trip before the emulator is stopped: that is outside it).
-    t = tr["t"] - tr["control_start"]
-    window = (t >= 0) & (t <= DURATION)
+    window = (tr["t"] >= tr["control_start"]) & (tr["t"] <= end)
     assert np.all(tr["mode"][window] == PlantMode.RUNNING) and es["interlocks"] == 0
-    hil, off = hil_metrics(tr, scenario), offline_metrics(scenario)
+    hil, off = hil_metrics(tr, cs, scenario), offline_metrics(scenario)
     keys = ("dT1_rise_time_s", "dT2_max_dev_K", "Tf1_final_W", "Tf2_final_W",
             "dT1_final_error_K", "dT1_overshoot_K")
     diff = {k: math.nan if hil[k] is None else hil[k] - off[k] for k in keys}

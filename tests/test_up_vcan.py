@@ -491,14 +491,20 @@ def rate_check(name: str, n: int, span: float, rate: float, expected: float, why
     return msg
 
 
+def publishing_ticks(tr: dict[str, Any]) -> np.ndarray:
+    """The trace's ticks that published plant/state (every ``1 / (state_rate_hz x step)``-th
+    tick index; a tick skipped by an overrun publishes nothing)."""
+    every = round(1.0 / (RATE_HZ * STEP))
+    idx = np.rint(tr["t"] / STEP).astype(int)
+    return tr["t"][idx % every == 0]
+
+
 def plant_state_check(name: str, tp: np.ndarray, tr: dict[str, Any], why: str) -> str:
     """plant/state samples against the emulator's trace, which has every tick that ran:
     the plant publishes on every ``1 / (state_rate_hz x step)``-th tick index, so over the
     samples' span the recording has exactly those ticks of the trace (a tick skipped by
     an overrun publishes nothing), within 2 samples at the ends (0 lost)."""
-    every = round(1.0 / (RATE_HZ * STEP))
-    idx = np.rint(tr["t"] / STEP).astype(int)
-    pub = tr["t"][idx % every == 0]
+    pub = publishing_ticks(tr)
     pub = pub[(pub >= tp[0] - 1e-6) & (pub <= tp[-1] + 1e-6)]
     share = pub.size / (RATE_HZ * (tp[-1] - tp[0]))
     msg = rate_check(name, tp.size, tp[-1] - tp[0], RATE_HZ, pub.size,
@@ -763,12 +769,14 @@ def no_peer_run(tmp_path_factory: pytest.TempPathFactory) -> DaemonRun:
 
 def check_controlled(run: DaemonRun, label: str) -> dict[str, Any]:
     tr = run.trace
-    t = tr["t"] - tr["control_start"]
-    window = (t >= 0) & (t <= SPAN5)
-    m = trace_metrics(tr, "paper-set1", SPAN5)
+    end = rigproc.control_end(run.ctl, SPAN5)
+    window = (tr["t"] >= tr["control_start"]) & (tr["t"] <= end)  # while controlled
+    m = trace_metrics(tr, "paper-set1", SPAN5, origin=rigproc.control_origin(run.ctl))
     why = f"{label}: {m}; {run.load}"
     assert run.ctl["state"] == "SAFE", why
-    assert t[-1] >= SPAN5 - rigproc.TRACE_END_SLACK_S, f"emulator stopped early; {why}"
+    assert tr["t"][-1] >= end - rigproc.TRACE_END_SLACK_S, (
+        f"emulator stopped early: trace ends at {tr['t'][-1]:.2f} s, the controller stopped "
+        f"at {end:.2f} s (control_start {tr['control_start']:.2f} s); {why}")
     assert np.all(tr["mode"][window] == PlantMode.RUNNING) and run.emu["interlocks"] == 0, why
     assert not m["diverged"], why
     # The bounds of test_rig_vcan.py's closed loop (offline at 60 s: 0.03 K / 2 mK; on the
@@ -803,7 +811,8 @@ def test_recorder_killed_the_loop_is_unaffected(kill_run: KillRun,
     assert k.rec1_rc == -signal.SIGKILL
     assert 0 < k.kill_sim < k.trace["control_start"] + SPAN5 - 20, k.kill_sim
     m = check_controlled(k, "recorder killed")
-    base = trace_metrics(no_peer_run.trace, "paper-set1", SPAN5)
+    base = trace_metrics(no_peer_run.trace, "paper-set1", SPAN5,
+                         origin=rigproc.control_origin(no_peer_run.ctl))
     keys = ("dT1_rise_time_s", "dT2_max_dev_K", "Tf1_final_W", "Tf2_final_W",
             "dT1_final_error_K", "dT1_overshoot_K")
     diff = {key: m[key] - base[key] for key in keys}
@@ -825,7 +834,7 @@ def test_restarted_recorder_resumes_recording(kill_run: KillRun, tmp_path: Path)
     d = read_scalars(k.rec2, ["/plant/state/dT1", "/controller/state/state"])
     tp = d["/plant/state/dT1"][0]
     tc, st = d["/controller/state/state"]
-    end = k.trace["control_start"] + SPAN5
+    end = rigproc.control_end(k.ctl, SPAN5)
     # The killed file: no footer, but what was flushed (every --flush-s) is there.
     fixed = tmp_path / "first-fixed.rrd"
     opt = subprocess.run([str(RERUN), "rrd", "optimize", str(k.rec1), "-o", str(fixed)],
@@ -842,8 +851,13 @@ def test_restarted_recorder_resumes_recording(kill_run: KillRun, tmp_path: Path)
     print("\n" + msg)
     # Only samples from after the restart (the first file had the ones before) ...
     assert k.kill_sim < tp[0] <= k.restart_sim + 2.0, msg
-    # ... up to the end of the run, at the documented rate.
-    assert tp[-1] >= end and tc[st == RUNNING][-1] >= end - 0.5, msg
+    # ... up to the end of the run: the emulator ran past the controller's stop, and its
+    # publishing ticks are in the file up to the last 2 (in flight when it was stopped,
+    # as plant_state_check allows at the ends); then at the documented rate.
+    pub = publishing_ticks(k.trace)
+    assert k.trace["t"][-1] >= end - rigproc.TRACE_END_SLACK_S, msg
+    assert tp[-1] >= pub[-3] - 1e-6 and tc[st == RUNNING][-1] >= end - 0.5, \
+        f"last publishing ticks {pub[-3:]}; {msg}"
     plant_state_check("plant/state (second file)", tp, k.trace, k.load)
     assert opt.returncode == 0, opt.stderr
     assert k.kill_sim - 4.0 <= first_last <= k.kill_sim + 0.5, msg
