@@ -33,8 +33,8 @@ import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -617,10 +617,60 @@ class DaemonRun:
     ctl: dict[str, Any]
     ctl_log: str
     emu_log: str
+    earlier: str = field(default="", kw_only=True)  # starved attempts made before this one
 
     @property
     def load(self) -> str:
-        return daemons_load(self.emu, self.ctl, self.ctl_log)
+        return daemons_load(self.emu, self.ctl, self.ctl_log) + self.earlier
+
+    @property
+    def stale_episodes(self) -> int:
+        return self.ctl_log.count("RUNNING -> SAFE")
+
+    def starved(self) -> str | None:
+        """Why this run says nothing about the telemetry path (the guest CPU was taken
+        from under the real-time daemons), or None."""
+        if self.stale_episodes:
+            return f"{self.stale_episodes} stale (SAFE) episode(s)"
+        if self.emu["watchdog_trips"] > 1:  # once at the end: the stopped controller
+            return f"the plant's watchdog tripped {self.emu['watchdog_trips']}x"
+        worst = max(skipped(self.emu), skipped(self.ctl))
+        if worst > STARVED_SKIP:
+            return f"{worst:.0%} of a daemon's cycles skipped"
+        return None
+
+
+#: Runs of a fixture made at most (see :func:`unstarved`).
+RUN_ATTEMPTS = 3
+#: A quiet guest skips 0-10 % of the daemons' cycles in these runs (measured 2-8 %);
+#: beyond this share the guest was starved (54-63 % seen, with the host's steal time
+#: at a quarter of both CPUs in bursts of 20 s).
+STARVED_SKIP = 0.20
+
+
+def unstarved(make: Callable[[int], DaemonRun], what: str) -> DaemonRun:
+    """``make(attempt)`` again, at most RUN_ATTEMPTS times, while the run was starved.
+
+    The host's hypervisor takes the CPU from the whole single-CPU guest in bursts (its
+    steal time up to a quarter of both CPUs for 20 s); a 60 s closed loop caught in one
+    skips a fifth of its cycles or more, or a temperature frame misses its 0.25 s (wall,
+    at 2x) stale window and the controller goes SAFE: its figures then say nothing about
+    the recorder, the tap or Zenoh.  Such a run is reported (printed, and in the kept
+    run's messages) and made again; a cause that repeats fails the test.  Starvation
+    that the run under test causes itself (a starting recorder) would repeat, so it is
+    not hidden.
+    """
+    notes: list[str] = []
+    for attempt in range(1, RUN_ATTEMPTS + 1):
+        run = make(attempt)
+        why = run.starved()
+        if why is None or attempt == RUN_ATTEMPTS:
+            run.earlier = "".join(f"; earlier attempt {n}" for n in notes)
+            return run
+        note = f"{what} attempt {attempt} starved ({why}): {run.load}"
+        print(f"\n{note}; running it again")
+        notes.append(note)
+    raise AssertionError("unreachable")
 
 
 @contextlib.contextmanager
@@ -680,13 +730,27 @@ class KillRun(DaemonRun):
     kill_sim: float  # plant time at the recorder's SIGKILL (from the wall clock)
     restart_sim: float  # plant time when the second recorder was ready
 
+    def starved(self) -> str | None:
+        """Also: the replacement recorder (warm, ready in 5-10 s of plant time on a quiet
+        guest) ready too late to record the run's last 20 s."""
+        why = super().starved()
+        if why is None and self.restart_sim > rigproc.control_end(self.ctl, SPAN5) - 20:
+            why = (f"the replacement recorder ready only at {self.restart_sim:.1f} s, "
+                   f"{self.restart_sim - self.kill_sim:.1f} s after the kill")
+        return why
+
 
 @pytest.fixture(scope="module")
 def kill_run(tmp_path_factory: pytest.TempPathFactory) -> KillRun:
     """Recorder, then emulator + controller (telemetry on, paper-set1, 60 s); the recorder
     SIGKILLed ~10 s (sim) into the control and a new one started into a second file."""
     need_vcan()
-    tmp = tmp_path_factory.mktemp("reckill")
+    base = tmp_path_factory.mktemp("reckill")
+    return unstarved(lambda n: _kill_run(base / f"attempt{n}"), "recorder-kill run")
+
+
+def _kill_run(tmp: Path) -> KillRun:
+    tmp.mkdir()
     rec1_f, rec2_f = tmp / "first.rrd", tmp / "second.rrd"
     common = ("--scenario", "paper-set1", "--speed", str(SPEED))
     rec1 = start_recorder(tmp, rec1_f)
@@ -751,7 +815,12 @@ def no_peer_run(tmp_path_factory: pytest.TempPathFactory) -> DaemonRun:
     """Emulator + controller, telemetry enabled, each alone on Zenoh (no recorder, and
     not even each other); paper-set1, 60 s, like kill_run."""
     need_vcan()
-    tmp = tmp_path_factory.mktemp("nopeer")
+    base = tmp_path_factory.mktemp("nopeer")
+    return unstarved(lambda n: _no_peer_run(base / f"attempt{n}"), "no-peer run")
+
+
+def _no_peer_run(tmp: Path) -> DaemonRun:
+    tmp.mkdir()
     common = ("--scenario", "paper-set1", "--speed", str(SPEED))
     with publishing("emulator", tmp, *common, "--config", str(isolated_rig(tmp, "plant")),
                     trace=True) as emu, \
