@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import threading
 import time
 import zlib
@@ -32,6 +33,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import zenoh
 
+from hil.memory import rss_kib, trim_heap
 from hil.telemetry import KEY_PREFIX, rig_selector, split_key
 
 log = logging.getLogger(__name__)
@@ -44,6 +46,8 @@ DEFAULT_FLUSH_S = 30.0
 LIVE_FLUSH_S = 1.0  # with a live viewer: it should follow the run
 CHUNK_ROWS = 4096  # a column this long is written at once (rerun's own batcher's default)
 _FLUSH_CHECK_S = 0.5
+#: wall s between two trims of the C heap (hil.memory.trim_heap), after a write
+TRIM_S = 30.0
 
 
 class MalformedSample(ValueError):
@@ -63,6 +67,8 @@ class RecorderStats:
     restarts: int = 0
     sink_errors: int = 0  # the .rrd (or a live sink) could not be written
     flush_timeouts: int = 0  # the sink's writer was behind: still writing, nothing lost
+    trims: int = 0  # the C heap trimmed (every TRIM_S after a write)
+    trimmed_kib: int = 0  # resident memory those trims gave back
     samples: dict[str, int] = field(default_factory=dict)  # per entity path
 
     def summary(self) -> dict[str, int]:
@@ -272,9 +278,10 @@ class Recorder:
         self.rec.send_property("recorder", rr.AnyValues(**self.stats.summary()))
         s = self.stats
         msg = ("recorder: %d samples received, %d recorded, %d lost, %d malformed, "
-               "%d missed before start, %d publisher restarts")
+               "%d missed before start, %d publisher restarts; heap trimmed %dx, %.1f MiB "
+               "given back")
         args = (s.received, s.recorded, s.lost + s.overflow, s.malformed, s.missed_at_start,
-                s.restarts)
+                s.restarts, s.trims, s.trimmed_kib / 1024)
         bad = s.lost or s.overflow or s.sink_errors
         log.log(logging.ERROR if bad else logging.INFO, msg, *args)
         return s
@@ -484,6 +491,7 @@ def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
         if on_ready is not None:
             on_ready()
         next_check = time.monotonic() + _FLUSH_CHECK_S
+        next_trim = time.monotonic() + TRIM_S
         while not stop.is_set():
             stop.wait(0.02)
             recorder.pump()
@@ -496,6 +504,9 @@ def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
                 next_check = time.monotonic() + min(_FLUSH_CHECK_S, flush_s)
             if sent:
                 _flush_sinks(rec, recorder, timeout=5.0)
+                if time.monotonic() >= next_trim:
+                    _trim(recorder)
+                    next_trim = time.monotonic() + TRIM_S
     finally:
         for s in (sub, token_sub):
             try:
@@ -506,6 +517,16 @@ def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
         _flush_sinks(rec, recorder, timeout=10.0)
         rec.disconnect()
     return stats
+
+
+def _trim(recorder: Recorder) -> None:
+    """The written buffers' memory back to the OS (counted: trims, KiB returned)."""
+    before = rss_kib(os.getpid())
+    if trim_heap():
+        after = rss_kib(os.getpid())
+        recorder.stats.trims += 1
+        if before is not None and after is not None and after < before:
+            recorder.stats.trimmed_kib += before - after
 
 
 def _flush_sinks(rec: rr.RecordingStream, recorder: Recorder, *, timeout: float) -> None:

@@ -478,7 +478,12 @@ def test_plant_to_controller_loss_sends_the_controller_safe_then_back() -> None:
     ev = [f["event"] for s, _, f in r.ctl_tel.samples if s == "events" and "event" in f]
     assert "controller SAFE (SENSOR_STALE)" in ev, ev
     assert "controller RUNNING (NONE)" in ev[ev.index("controller SAFE (SENSOR_STALE)"):], ev
-    assert r.emu_summary["faults"]["bus"]["dropped"] >= 50
+    # Every PlantTemps of the window dropped: one per emulator tick that ran in it (a
+    # loaded host skips ticks, so not always the 60 of 0.6 s at 100 Hz).
+    tf = r.trace()["tf"]
+    sent = int(np.count_nonzero((tf >= 1.0) & (tf < 1.6)))
+    dropped = r.emu_summary["faults"]["bus"]["dropped"]
+    assert sent >= 20 and sent - 1 <= dropped <= sent + 1, (sent, dropped)
 
 
 def test_delay_and_duplicates_on_heatcmd() -> None:

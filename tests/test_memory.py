@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from hil.memory import MemoryLog, rss_kib
+from hil.memory import MemoryLog, rss_kib, trim_heap
 
 pytestmark = pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs /proc")
 
@@ -75,3 +75,25 @@ def test_a_restarted_process_starts_a_new_series() -> None:
         for p in (a, b):
             p.kill()
             p.wait()
+
+
+def test_trim_heap_gives_a_fragmented_heap_back() -> None:
+    """50 MB of 1 kB blocks freed but every 64th: glibc keeps the freed space resident
+    (the survivors pin the heap's top), malloc_trim(0) hands it back."""
+    pid = os.getpid()
+    trim_heap()
+    r0 = rss_kib(pid)
+    blocks = [bytes(1000) + i.to_bytes(4, "little") for i in range(50_000)]
+    keep = blocks[::64]
+    r1 = rss_kib(pid)
+    del blocks
+    r2 = rss_kib(pid)
+    assert trim_heap() is True
+    r3 = rss_kib(pid)
+    assert None not in (r0, r1, r2, r3)
+    grown = r1 - r0
+    assert grown > 40_000, (r0, r1)
+    # Without the trim most of it stays resident; with it, most goes.
+    assert r2 - r0 > 0.5 * grown, (r0, r1, r2)
+    assert r2 - r3 > 0.5 * grown, (r0, r1, r2, r3)
+    assert len(keep) == 782

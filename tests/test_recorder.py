@@ -21,6 +21,7 @@ from hil.recorder import (
     MalformedSample,
     Recorder,
     _flush_sinks,
+    _trim,
     flatten_fields,
     open_recording,
     parse_sample,
@@ -192,6 +193,15 @@ def test_a_flush_timeout_is_not_a_sink_error(error: str, timeouts: int, errors: 
     r = Recorder(Failing(), rig="kiln")  # type: ignore[arg-type]
     _flush_sinks(r.rec, r, timeout=5.0)
     assert (r.stats.flush_timeouts, r.stats.sink_errors) == (timeouts, errors)
+
+
+def test_trim_counts_the_memory_it_gives_back() -> None:
+    r = Recorder(_Sent(), rig="kiln")  # type: ignore[arg-type]
+    blocks = [bytes(1000) + i.to_bytes(4, "little") for i in range(30_000)]
+    keep = blocks[::64]  # pins the heap: the freed rest stays resident until trimmed
+    del blocks
+    _trim(r)
+    assert r.stats.trims == 1 and r.stats.trimmed_kib > 10_000, (r.stats, len(keep))
 
 
 # --------------------------------------------------------------------------- end to end

@@ -38,3 +38,34 @@ def test_tap_checks_frames_and_stamps_sim_time() -> None:
     assert temps_samples[0][1] == 12.0 + 0.5 * 2.0  # sim time from PlantClock at speed 2
     assert temps_samples[0][2]["valid"] and abs(temps_samples[0][2]["dT1"] - 500.0) < 1e-3
     assert temps_samples[1][2]["valid"] is False and temps_samples[1][2]["verdict"] == "BadCrc"
+
+
+class _Queued:
+    """A bus whose socket holds ``n`` frames (None: more than can be drained)."""
+
+    def __init__(self, n: int | None) -> None:
+        self.left = n
+
+    def recv(self, timeout: float = 0.0) -> can.Message | None:
+        if self.left == 0:
+            return None
+        if self.left is not None:
+            self.left -= 1
+        return can.Message(arbitration_id=0x100, data=b"\0" * 8)
+
+
+def test_the_stop_drains_what_is_queued_within_its_budget(caplog) -> None:
+    from hil.cli.tap import _drain, _Fanout
+
+    got: list[can.Message] = []
+
+    class Sink:
+        def on_message_received(self, msg: can.Message) -> None:
+            got.append(msg)
+
+    fan = _Fanout([Sink()])
+    assert _drain(_Queued(3), fan, max_s=5.0) == 3 and len(got) == 3
+    assert "more queued" not in caplog.text
+    n = _drain(_Queued(None), fan, max_s=0.2)  # a bus that never goes quiet: bounded
+    assert n > 0 and len(got) == 3 + n
+    assert "still more queued after 0.2 s" in caplog.text

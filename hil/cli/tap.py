@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         notifier.stop()
         # Frames the kernel had already queued when the stop came were on the wire too
         # (on a busy CPU the tap lags its socket by a second or more): log them as well.
-        _drain(bus, fanout, max_s=15.0)
+        _drain(bus, fanout, max_s=DRAIN_S)
         if writer is not None:
             writer.stop()
         if tel is not None:
@@ -94,6 +94,12 @@ def run(args: argparse.Namespace) -> int:
     write_json(args.summary, summary)
     log.info("tap stopped: %d frames, verdicts %s", summary["frames"], summary["verdicts"])
     return stop.exit_code
+
+
+#: wall s the tap drains its socket at the stop: with the log's and Zenoh's close after
+#: it, within the 20 s `hil up` grants a child to stop (15 s was not, in an hour-long
+#: soak on a loaded guest: the tap was SIGKILLed while draining)
+DRAIN_S = 8.0
 
 
 class _Fanout:
@@ -126,6 +132,10 @@ def _drain(bus: object, listener: _Fanout, *, max_s: float) -> int:
             break
         listener.on_message_received(msg)
         n += 1
+    else:
+        log.warning("tap: %d frames logged after the stop and still more queued after %g s:"
+                    " the log ends before the bus did", n, max_s)
+        return n
     if n:
         log.info("tap: %d frames still queued at the stop, logged", n)
     return n
