@@ -20,9 +20,9 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import pytest
 
@@ -296,3 +296,60 @@ def control_end(ctl_summary: dict[str, Any], duration: float) -> float:
     tick 0 -- so control_start + duration can lie past the controller's stop, where the
     plant's watchdog cuts the heat."""
     return control_origin(ctl_summary) + duration
+
+
+# ------------------------------------------------------------------- a starved guest
+
+#: Runs made at most by :func:`unstarved`.
+RUN_ATTEMPTS = 3
+#: A quiet guest skips 0-10 % of the daemons' cycles in the vcan runs (measured 2-8 %);
+#: beyond this share the guest was starved (27-75 % seen, with the host's steal time at
+#: 20-40 % of both CPUs in bursts of 20 s to minutes: benchmarks/steal.py).
+STARVED_SKIP = 0.20
+
+T = TypeVar("T")
+
+
+def skipped_share(summary: dict[str, Any]) -> float:
+    """Share of a daemon's cycles skipped by overruns (its summary JSON)."""
+    return summary["overruns"] / max(1, summary["overruns"] + summary["cycles"])
+
+
+def starved(emu: dict[str, Any], ctl: dict[str, Any] | None, ctl_log: str) -> str | None:
+    """Why a run of the rig says nothing about what a test looks at because the guest
+    was starved, or None: a stale (SAFE) episode, a plant watchdog trip besides the one
+    after the controller's stop, or more than STARVED_SKIP of a daemon's cycles skipped."""
+    safe = ctl_log.count("RUNNING -> SAFE")
+    if safe:
+        return f"{safe} stale (SAFE) episode(s)"
+    if emu["watchdog_trips"] > 1:
+        return f"the plant's watchdog tripped {emu['watchdog_trips']}x"
+    worst = max(skipped_share(emu), skipped_share(ctl) if ctl else 0.0)
+    if worst > STARVED_SKIP:
+        return f"{worst:.0%} of a daemon's cycles skipped"
+    return None
+
+
+def unstarved(make: Callable[[int], T], why_starved: Callable[[T], str | None], what: str,
+              describe: Callable[[T], str] = str) -> tuple[T, str]:
+    """``make(attempt)`` again, at most RUN_ATTEMPTS times, while ``why_starved`` says
+    the run was starved; returns the run kept and a note on the starved ones before it.
+
+    The host's hypervisor takes the CPU from the whole single-CPU guest in bursts; a
+    closed loop caught in one skips a fifth of its cycles or more, or a temperature
+    frame misses its 0.25 s (wall, at 2x) stale window and the controller goes SAFE.
+    Such a run says nothing about the recorder, the tap, Zenoh or the bus.  It is
+    reported (printed, and in the note for the kept run's messages) and made again; a
+    cause that repeats fails the test, so starvation that the run under test causes
+    itself (a starting recorder) is not hidden.
+    """
+    notes: list[str] = []
+    for attempt in range(1, RUN_ATTEMPTS + 1):
+        run = make(attempt)
+        why = why_starved(run)
+        if why is None or attempt == RUN_ATTEMPTS:
+            return run, "".join(f"; earlier attempt {n}" for n in notes)
+        note = f"{what} attempt {attempt} starved ({why}): {describe(run)}"
+        print(f"\n{note}; running it again")
+        notes.append(note)
+    raise AssertionError("unreachable")

@@ -27,19 +27,44 @@ duration_s = 5.0
 """
 
 
-def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Path) -> None:
-    faults = tmp_path / "faults.toml"
+DURATION_S, STEP_S = 30.0, 0.01  # per run; rig.toml emulator.step_s
+
+
+def campaign(tmp: Path) -> tuple[subprocess.CompletedProcess, Path]:
+    tmp.mkdir()
+    faults = tmp / "faults.toml"
     faults.write_text(FAULTS)
-    out = tmp_path / "campaign"
+    out = tmp / "campaign"
     res = subprocess.run(
         [sys.executable, "-m", "hil.cli", "campaign", "--faults", str(faults), "--out",
-         str(out), "--duration", "30", "--speed", "2", "--fuzz-frames", "5000",
+         str(out), "--duration", str(DURATION_S), "--speed", "2", "--fuzz-frames", "5000",
          "--config-examples", "20", "--json"],
         cwd=rigproc.ROOT, capture_output=True, text=True, timeout=900)
+    return res, out
+
+
+def starved(run: tuple[subprocess.CompletedProcess, Path]) -> str | None:
+    """A run of the campaign (the baseline or the fault's) whose emulator skipped more
+    than rigproc.STARVED_SKIP of the controlled span's ticks: the host starved the
+    guest (see rigproc.unstarved), so detection and recovery times say nothing."""
+    f = run[1] / "campaign.json"
+    if not f.exists():
+        return None
+    report = json.loads(f.read_text())
+    for r in (report["baseline"], *report["faults"]):
+        share = r["counters"]["overruns"] * STEP_S / DURATION_S
+        if share > rigproc.STARVED_SKIP:
+            return f"{r['fault']}: {share:.0%} of the emulator's ticks skipped"
+    return None
+
+
+def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Path) -> None:
+    (res, out), note = rigproc.unstarved(lambda n: campaign(tmp_path / f"attempt{n}"),
+                                         starved, "campaign", lambda r: str(r[1]))
     assert (out / "campaign.md").exists(), res.stderr[-3000:]
     report = json.loads((out / "campaign.json").read_text())
     md = (out / "campaign.md").read_text()
-    print("\n" + md)
+    print("\n" + md + note)
     assert res.returncode == 0, (report["violations"], res.stderr[-3000:])
     assert report["violations"] == []
     base, (kill,) = report["baseline"], report["faults"]

@@ -80,7 +80,8 @@ def closed_loop(tmp_path: Path, channel: str, scenario: str, *ctrl_args: str,
         rc = ctl.wait(duration / SPEED + 120)
         assert rc == 0, f"controller exit {rc}:\n{ctl.log_tail()}"
         ctl_summary = ctl.summary()
-        ctl_summary["safe_episodes"] = ctl.log_text().count("RUNNING -> SAFE")
+        ctl_summary["log"] = ctl.log_text()
+        ctl_summary["safe_episodes"] = ctl_summary["log"].count("RUNNING -> SAFE")
         emu_summary = emu.stop()
         return emu.trace(), emu_summary, ctl_summary
 
@@ -101,7 +102,13 @@ def rig_health(es: dict[str, Any], cs: dict[str, Any]) -> str:
 @pytest.mark.parametrize("scenario", ["paper-set1", "paper-set2"])
 def test_closed_loop_matches_the_offline_model(tmp_path: Path, vcan_channel: str,
                                                scenario: str) -> None:
-    tr, es, cs = closed_loop(tmp_path, vcan_channel, scenario)
+    def attempt(n: int) -> tuple[dict, dict, dict]:
+        (tmp_path / f"attempt{n}").mkdir()
+        return closed_loop(tmp_path / f"attempt{n}", vcan_channel, scenario)
+
+    (tr, es, cs), earlier = rigproc.unstarved(
+        attempt, lambda r: rigproc.starved(r[1], r[2], r[2]["log"]), f"{scenario} run",
+        lambda r: rig_health(r[1], r[2]))
     assert cs["state"] == "SAFE"  # said so on the bus at its clean stop
     end = rigproc.control_end(cs, DURATION)
     assert tr["t"][-1] >= end - rigproc.TRACE_END_SLACK_S, \
@@ -116,7 +123,7 @@ def test_closed_loop_matches_the_offline_model(tmp_path: Path, vcan_channel: str
             "dT1_final_error_K", "dT1_overshoot_K")
     diff = {k: math.nan if hil[k] is None else hil[k] - off[k] for k in keys}
     health = rig_health(es, cs)
-    why = f"HIL - offline {diff}; {health}"
+    why = f"HIL - offline {diff}; {health}{earlier}"
     print(f"\n{scenario}: HIL {hil}\n  offline {off}\n  {why}")
     # They reach their references ...
     assert not hil["diverged"], why

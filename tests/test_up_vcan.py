@@ -125,9 +125,7 @@ def load_trace(path: Path) -> dict[str, Any]:
     return tr
 
 
-def skipped(s: dict[str, Any]) -> float:
-    """Share of a daemon's cycles skipped by overruns."""
-    return s["overruns"] / max(1, s["overruns"] + s["cycles"])
+skipped = rigproc.skipped_share
 
 
 def load_report(run_dir: Path) -> str:
@@ -361,6 +359,16 @@ class CansendRun:
     candump: list[str]
     new: tuple[float, float]
 
+    def starved(self) -> str | None:
+        """rigproc.starved on the run's summaries (None when they are missing: the
+        tests then fail on that)."""
+        rd = self.run.run_dir
+        files = [rd / "emulator.json", rd / "controller.json", rd / "controller.log"]
+        if not all(f.exists() for f in files):
+            return None
+        emu, ctl = (json.loads(f.read_text()) for f in files[:2])
+        return rigproc.starved(emu, ctl, files[2].read_text(errors="replace"))
+
 
 @pytest.fixture(scope="module")
 def cansend_run(tmp_path_factory: pytest.TempPathFactory) -> CansendRun:
@@ -368,7 +376,15 @@ def cansend_run(tmp_path_factory: pytest.TempPathFactory) -> CansendRun:
     alongside; SetPoints 0x200 sent with can-utils' cansend mid-run, built with the codec
     (CRC, advancing E2E counter), Override=1."""
     need_vcan()
-    tmp = tmp_path_factory.mktemp("cansend")
+    base = tmp_path_factory.mktemp("cansend")
+    run, _ = rigproc.unstarved(lambda n: _cansend_run(base / f"attempt{n}"),
+                               CansendRun.starved, "cansend run",
+                               lambda c: load_report(c.run.run_dir))
+    return run  # (a starved attempt before it is printed)
+
+
+def _cansend_run(tmp: Path) -> CansendRun:
+    tmp.mkdir()
     duration, new1, new2 = 40.0, 560.0, 700.0
     rd, rrd = tmp / "D", tmp / "R.rrd"
     argv = up_argv(rd, "--scenario", "paper-set1", "--duration", str(duration), "--record",
@@ -623,54 +639,17 @@ class DaemonRun:
     def load(self) -> str:
         return daemons_load(self.emu, self.ctl, self.ctl_log) + self.earlier
 
-    @property
-    def stale_episodes(self) -> int:
-        return self.ctl_log.count("RUNNING -> SAFE")
-
     def starved(self) -> str | None:
         """Why this run says nothing about the telemetry path (the guest CPU was taken
         from under the real-time daemons), or None."""
-        if self.stale_episodes:
-            return f"{self.stale_episodes} stale (SAFE) episode(s)"
-        if self.emu["watchdog_trips"] > 1:  # once at the end: the stopped controller
-            return f"the plant's watchdog tripped {self.emu['watchdog_trips']}x"
-        worst = max(skipped(self.emu), skipped(self.ctl))
-        if worst > STARVED_SKIP:
-            return f"{worst:.0%} of a daemon's cycles skipped"
-        return None
-
-
-#: Runs of a fixture made at most (see :func:`unstarved`).
-RUN_ATTEMPTS = 3
-#: A quiet guest skips 0-10 % of the daemons' cycles in these runs (measured 2-8 %);
-#: beyond this share the guest was starved (54-63 % seen, with the host's steal time
-#: at a quarter of both CPUs in bursts of 20 s).
-STARVED_SKIP = 0.20
+        return rigproc.starved(self.emu, self.ctl, self.ctl_log)
 
 
 def unstarved(make: Callable[[int], DaemonRun], what: str) -> DaemonRun:
-    """``make(attempt)`` again, at most RUN_ATTEMPTS times, while the run was starved.
-
-    The host's hypervisor takes the CPU from the whole single-CPU guest in bursts (its
-    steal time up to a quarter of both CPUs for 20 s); a 60 s closed loop caught in one
-    skips a fifth of its cycles or more, or a temperature frame misses its 0.25 s (wall,
-    at 2x) stale window and the controller goes SAFE: its figures then say nothing about
-    the recorder, the tap or Zenoh.  Such a run is reported (printed, and in the kept
-    run's messages) and made again; a cause that repeats fails the test.  Starvation
-    that the run under test causes itself (a starting recorder) would repeat, so it is
-    not hidden.
-    """
-    notes: list[str] = []
-    for attempt in range(1, RUN_ATTEMPTS + 1):
-        run = make(attempt)
-        why = run.starved()
-        if why is None or attempt == RUN_ATTEMPTS:
-            run.earlier = "".join(f"; earlier attempt {n}" for n in notes)
-            return run
-        note = f"{what} attempt {attempt} starved ({why}): {run.load}"
-        print(f"\n{note}; running it again")
-        notes.append(note)
-    raise AssertionError("unreachable")
+    """rigproc.unstarved for a DaemonRun: the note goes into its ``load``."""
+    run, note = rigproc.unstarved(make, lambda r: r.starved(), what, lambda r: r.load)
+    run.earlier = note
+    return run
 
 
 @contextlib.contextmanager
