@@ -12,6 +12,7 @@ import ctypes
 import ctypes.util
 import functools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
@@ -28,7 +29,7 @@ def rss_kib(pid: int) -> int | None:
 
 
 @functools.cache
-def _malloc_trim() -> ctypes._CFuncPtr | None:
+def _malloc_trim() -> Callable[[int], int] | None:
     name = ctypes.util.find_library("c")
     try:
         fn = ctypes.CDLL(name or "libc.so.6").malloc_trim
