@@ -330,6 +330,48 @@ def starved(emu: dict[str, Any], ctl: dict[str, Any] | None, ctl_log: str) -> st
     return None
 
 
+#: How much slower than its best this process's CPU probe may be when a run starts
+#: (in a quiet guest it spreads over 74-108 ms, 1.46x); how long to wait at most for
+#: that, and the time between probes.
+CPU_SLOWDOWN, CPU_WAIT_S, CPU_POLL_S = 1.5, 240.0, 5.0
+_best_probe: list[float] = []
+
+
+def _cpu_probe() -> float:
+    """Wall s of a fixed piece of pure-Python work (no syscalls): the median of 5.  The
+    host's steal time shows in it as it does in the daemons' loops."""
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        acc = 0
+        for i in range(1_500_000):
+            acc += i
+        times.append(time.perf_counter() - t)
+    return sorted(times)[2]
+
+
+def wait_for_cpu() -> str:
+    """Before a run whose figures depend on keeping time: wait (at most CPU_WAIT_S) while
+    the CPU probe is more than CPU_SLOWDOWN x the best it has been in this process (the
+    host stealing the guest's CPU: its bursts last 20 s to minutes, so a run made again
+    at once lands in the same one).  Returns what was waited, or ''."""
+    start, slow, ok = time.monotonic(), False, 0
+    while True:
+        p = _cpu_probe()
+        best = min([*_best_probe, p])
+        _best_probe[:] = [best]
+        late = time.monotonic() - start
+        ok = ok + 1 if p <= CPU_SLOWDOWN * best else 0
+        slow = slow or not ok
+        # Quiet at once, or (once it was slow) twice in a row, CPU_POLL_S apart.
+        if (ok and not slow) or ok >= 2 or late >= CPU_WAIT_S:
+            if not slow:
+                return ""
+            return (f"waited {late:.0f} s for the CPU (probe {p * 1e3:.0f} ms, best "
+                    f"{best * 1e3:.0f} ms)")
+        time.sleep(CPU_POLL_S)
+
+
 def unstarved(make: Callable[[int], T], why_starved: Callable[[T], str | None], what: str,
               describe: Callable[[T], str] = str) -> tuple[T, str]:
     """``make(attempt)`` again, at most RUN_ATTEMPTS times, while ``why_starved`` says
@@ -339,12 +381,16 @@ def unstarved(make: Callable[[int], T], why_starved: Callable[[T], str | None], 
     closed loop caught in one skips a fifth of its cycles or more, or a temperature
     frame misses its 0.25 s (wall, at 2x) stale window and the controller goes SAFE.
     Such a run says nothing about the recorder, the tap, Zenoh or the bus.  It is
-    reported (printed, and in the note for the kept run's messages) and made again; a
+    reported (printed, and in the note for the kept run's messages) and made again,
+    each attempt once the CPU probe says the burst is over (:func:`wait_for_cpu`); a
     cause that repeats fails the test, so starvation that the run under test causes
     itself (a starting recorder) is not hidden.
     """
     notes: list[str] = []
     for attempt in range(1, RUN_ATTEMPTS + 1):
+        waited = wait_for_cpu()
+        if waited:
+            print(f"\n{what} attempt {attempt}: {waited}")
         run = make(attempt)
         why = why_starved(run)
         if why is None or attempt == RUN_ATTEMPTS:
