@@ -343,9 +343,11 @@ def test_rig_and_recorder_on_two_hosts_through_a_router(tmp_path: Path,
     assert 0 < counts["/controller/state/k1"] <= n_ctl  # not on WAITING samples
     t_ref = series["/controller/state/ref1"][0]
     assert t_ref[-1] >= cs["t0"] + DURATION - 0.1, (t_ref[-1], cs["t0"])
-    # 1 Hz streams: one per simulated second.
-    assert abs(counts["/plant/bus/tx_frames"] - es["sim_time_s"]) <= 2, counts
-    assert abs(counts["/controller/timing/cycles"] - (cs["sim_time_s"] - t_ref[0])) <= 2, counts
+    # 1 Hz streams, each sample at least 1 s after the last: an overrun stretches an
+    # interval by the ticks it skipped (the bound of test_up_vcan's 1 Hz check).
+    for name, span in (("/plant/bus/tx_frames", es["sim_time_s"]),
+                       ("/controller/timing/cycles", cs["sim_time_s"] - t_ref[0])):
+        assert span / 1.1 <= counts[name] <= span + 2, (name, span, counts)
 
 
 # ----------------------------------------------------------------------------- host test

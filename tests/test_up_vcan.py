@@ -392,7 +392,10 @@ def _cansend_run(tmp: Path) -> CansendRun:
     enc = Codec().encoder("SetPoints")
     out_f, err_f, dump = tmp / "up.out", tmp / "up.err", tmp / "candump.log"
     with out_f.open("wb") as out, err_f.open("wb") as err, dump.open("wb") as dfh:
-        cd = subprocess.Popen(["candump", "-L", "vcan0"], stdout=dfh, stderr=subprocess.PIPE)
+        # A receive buffer like the tap's (hil.cli.tap.RX_BUFFER_BYTES): with the default
+        # one, candump starved by the host dropped 50 of 3538 PlantTemps in a CI run.
+        cd = subprocess.Popen(["candump", "-L", "-r", str(32 * 1024 * 1024), "vcan0"],
+                              stdout=dfh, stderr=subprocess.PIPE)
         proc = None
         try:
             time.sleep(0.5)
