@@ -303,7 +303,7 @@ def control_end(ctl_summary: dict[str, Any], duration: float) -> float:
 #: Runs made at most by :func:`unstarved`.
 RUN_ATTEMPTS = 3
 #: A quiet guest skips 0-10 % of the daemons' cycles in the vcan runs (measured 2-8 %);
-#: beyond this share the guest was starved (27-75 % seen, with the host's steal time at
+#: beyond this share the guest was starved (27-78 % seen, with the host's steal time at
 #: 20-40 % of both CPUs in bursts of 20 s to minutes: benchmarks/steal.py).
 STARVED_SKIP = 0.20
 

@@ -96,4 +96,4 @@ def test_trim_heap_gives_a_fragmented_heap_back() -> None:
     # Without the trim most of it stays resident; with it, most goes.
     assert r2 - r0 > 0.5 * grown, (r0, r1, r2)
     assert r2 - r3 > 0.5 * grown, (r0, r1, r2, r3)
-    assert len(keep) == 782
+    del keep  # alive up to here: it pins the freed blocks' pages in the heap

@@ -44,8 +44,8 @@ SENSOR_STALE = 1  # FaultCode
 # the bus quantises dT to 1 mK; the controller's phase against the plant's tick is
 # random (a command lands at the next tick, 0..1 sample late on top of the one-sample
 # delay the offline model has; the metrics are taken on the controller's own scenario
-# origin, not the emulator's control_start, which lags it); on the shared single-CPU machine the odd
-# overrun holds a command one tick longer.  Each of these moves the 150 K step by
+# origin, not the emulator's control_start, which lags it); on the shared single-CPU
+# machine the odd overrun holds a command one tick longer.  Each of these moves the 150 K step by
 # milliseconds, so: rise time within 0.5 s (offline 18.6 s), ΔT2 deviation within
 # 50 mK of the offline one (offline 3-4 mK; 1 mK quantisation feeds straight into
 # the ΔT2 loop), final heat flows within 2 % (offline 104 / 36 kW: at 80 s the delivered
@@ -80,18 +80,17 @@ def closed_loop(tmp_path: Path, channel: str, scenario: str, *ctrl_args: str,
         rc = ctl.wait(duration / SPEED + 120)
         assert rc == 0, f"controller exit {rc}:\n{ctl.log_tail()}"
         ctl_summary = ctl.summary()
-        ctl_summary["log"] = ctl.log_text()
-        ctl_summary["safe_episodes"] = ctl_summary["log"].count("RUNNING -> SAFE")
+        ctl_summary["log"] = ctl.log_text()  # for rig_health and rigproc.starved
         emu_summary = emu.stop()
         return emu.trace(), emu_summary, ctl_summary
 
 
 def rig_health(es: dict[str, Any], cs: dict[str, Any]) -> str:
     """How far the run was from real time (for the failure messages, not asserted)."""
-    def skipped(s: dict[str, Any]) -> str:
-        return f"{s['overruns'] / max(1, s['overruns'] + s['cycles']):.0%}"
-    return (f"rig load: emulator skipped {skipped(es)} of its ticks, controller {skipped(cs)} "
-            f"of its cycles, {cs['safe_episodes']} stale (SAFE) episodes; a shared machine "
+    skipped = rigproc.skipped_share
+    return (f"rig load: emulator skipped {skipped(es):.0%} of its ticks, controller "
+            f"{skipped(cs):.0%} of its cycles, {cs['log'].count('RUNNING -> SAFE')} stale "
+            "(SAFE) episodes; a shared machine "
             "running other sandboxes at the same time overloads the single guest CPU")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 from pathlib import Path
 
 log = logging.getLogger("hil.tap")
@@ -36,8 +37,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import time
-
     import can
 
     from hil.bus import enlarge_rx_buffer, open_bus
@@ -122,20 +121,14 @@ class _Fanout:
 def _drain(bus: object, listener: _Fanout, *, max_s: float) -> int:
     """Hand what the socket still holds to ``listener`` (at most ``max_s`` wall seconds:
     the bus may still be busy); returns the number of frames."""
-    import time
-
-    n = 0
-    end = time.monotonic() + max_s
-    while time.monotonic() < end:
-        msg = bus.recv(timeout=0.0)  # type: ignore[attr-defined]
-        if msg is None:
-            break
+    n, end = 0, time.monotonic() + max_s
+    while (msg := bus.recv(timeout=0.0)) is not None:  # type: ignore[attr-defined]
         listener.on_message_received(msg)
         n += 1
-    else:
-        log.warning("tap: %d frames logged after the stop and still more queued after %g s:"
-                    " the log ends before the bus did", n, max_s)
-        return n
+        if time.monotonic() >= end:
+            log.warning("tap: %d frames logged after the stop and still more queued after "
+                        "%g s: the log ends before the bus did", n, max_s)
+            return n
     if n:
         log.info("tap: %d frames still queued at the stop, logged", n)
     return n
