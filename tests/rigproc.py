@@ -335,6 +335,16 @@ def starved(emu: dict[str, Any], ctl: dict[str, Any] | None, ctl_log: str) -> st
 #: that, and the time between probes.
 CPU_SLOWDOWN, CPU_WAIT_S, CPU_POLL_S = 1.5, 240.0, 5.0
 _best_probe: list[float] = []
+#: Wall s a whole test session may spend on waits and runs made again (the sandbox
+#: kills the vcan suite at 1500 s; it takes 12-15 min without them): once spent, a run
+#: is taken as it came.  A host busy for the whole session fails the tests, not the
+#: sandbox's timeout.
+EXTRA_BUDGET_S = 360.0
+_extra_spent: list[float] = [0.0]
+
+
+def _budget_left() -> float:
+    return max(0.0, EXTRA_BUDGET_S - _extra_spent[0])
 
 
 def _cpu_probe() -> float:
@@ -364,7 +374,8 @@ def wait_for_cpu() -> str:
         ok = ok + 1 if p <= CPU_SLOWDOWN * best else 0
         slow = slow or not ok
         # Quiet at once, or (once it was slow) twice in a row, CPU_POLL_S apart.
-        if (ok and not slow) or ok >= 2 or late >= CPU_WAIT_S:
+        if (ok and not slow) or ok >= 2 or late >= min(CPU_WAIT_S, _budget_left()):
+            _extra_spent[0] += late
             if not slow:
                 return ""
             return (f"waited {late:.0f} s for the CPU (probe {p * 1e3:.0f} ms, best "
@@ -391,11 +402,18 @@ def unstarved(make: Callable[[int], T], why_starved: Callable[[T], str | None], 
         waited = wait_for_cpu()
         if waited:
             print(f"\n{what} attempt {attempt}: {waited}")
+        t0 = time.monotonic()
         run = make(attempt)
+        if attempt > 1:
+            _extra_spent[0] += time.monotonic() - t0
         why = why_starved(run)
+        if why is not None and attempt < RUN_ATTEMPTS and not _budget_left():
+            notes.append(f"this {what} attempt {attempt} starved ({why}), not made again: the "
+                         f"session's {EXTRA_BUDGET_S:.0f} s for waits and re-runs is spent")
+            why = None
         if why is None or attempt == RUN_ATTEMPTS:
-            return run, "".join(f"; earlier attempt {n}" for n in notes)
+            return run, "".join(f"; {n}" for n in notes)
         note = f"{what} attempt {attempt} starved ({why}): {describe(run)}"
         print(f"\n{note}; running it again")
-        notes.append(note)
+        notes.append(f"earlier {note}")
     raise AssertionError("unreachable")
