@@ -152,14 +152,8 @@ class Controller:
 
     # ------------------------------------------------------------------ time
     def rx_mono(self, rec: Received) -> float:
-        """When a frame arrived, on the monotonic clock: from its receive timestamp
-        (the kernel's on socketcan), not from when the listener thread got to it."""
-        ts = rec.frame.timestamp
-        if ts and ts > 0:
-            mono = ts - self._epoch_offset
-            if mono <= rec.rx_time + 1e-4:  # a sane timestamp is never after processing
-                return mono
-        return rec.rx_time
+        """When a frame arrived, on the monotonic clock (:meth:`Received.arrived`)."""
+        return rec.arrived(self._epoch_offset)
 
     def plant_time(self, now: float) -> float:
         """Simulated time on the plant's clock, extrapolated from its last PlantClock frame."""

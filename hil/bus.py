@@ -150,6 +150,18 @@ class Received:
     frame: Decoded
     rx_time: float
 
+    def arrived(self, epoch_offset: float) -> float:
+        """When the frame arrived, on the monotonic clock: its receive timestamp (the
+        kernel's on socketcan, on the wall clock) less ``epoch_offset`` (``time.time() -
+        time.monotonic()``), not when a drain got to it, which a stalled process makes
+        late; :attr:`rx_time` when it has no timestamp or one after it was processed."""
+        ts = self.frame.timestamp
+        if ts and ts > 0:
+            mono = ts - epoch_offset
+            if mono <= self.rx_time + 1e-4:
+                return mono
+        return self.rx_time
+
 
 class LatestFrames(can.Listener):
     """Keeps the newest valid frame per ID and counts rejects by kind.

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import random
 import time
 from collections.abc import Callable
@@ -80,9 +81,12 @@ class BusClock:
     """The fault time (s from the plant's ControlStart) and the plant's sim time, from
     PlantClock/PlantSession frames drained off ``bus`` by :meth:`poll`.
 
-    Locks onto the first control session it sees: the fault time then runs on at
-    ``speed`` from there, through an emulator restart (whose new session starts its
-    clock from 0 again)."""
+    Locks onto the first control session it sees and refines its estimate with every
+    PlantClock frame of that session: each says the plant's clock was at least SimTime
+    when the frame arrived (its kernel receive time, not the poll's, which comes up to
+    a poll period late and later on a stalled CPU), so the tightest of them is kept.
+    The fault time then runs on at ``speed`` through an emulator restart (whose new
+    session starts its clock from 0 again: its frames no longer refine it)."""
 
     def __init__(self, bus: can.BusABC, codec: Any, speed: float) -> None:
         from hil.bus import LatestFrames
@@ -92,21 +96,31 @@ class BusClock:
         self.listener = LatestFrames(codec.decoder(("PlantClock", "PlantSession")))
         self._origin: float | None = None  # monotonic s of fault time 0
         self._sim_offset: float | None = None  # plant sim time at fault time 0
+        self._seen: object = None  # the PlantClock frame last used
+        self._last_sim = -math.inf
+        self._session_over = False
 
     def poll(self) -> None:
         from hil.bus import drain
 
         drain(self.bus, self.listener)
-        if self._origin is not None:
-            return
         clk, ses = self.listener.get("PlantClock"), self.listener.get("PlantSession")
-        if clk is None or ses is None or not int(ses.frame.signals["SessionFlags"]) & 1:
+        if (self._session_over or clk is None or clk is self._seen or ses is None
+                or not int(ses.frame.signals["SessionFlags"]) & 1):
             return
-        cs = float(ses.frame.signals["ControlStart"])
-        sim = float(clk.frame.signals["SimTime"]) + (time.monotonic() - clk.rx_time) * self.speed
-        self._origin = time.monotonic() - (sim - cs) / self.speed
-        self._sim_offset = cs
-        log.info("fault clock: plant under control since t=%.3f s", cs)
+        self._seen = clk
+        cs, sim = float(ses.frame.signals["ControlStart"]), float(clk.frame.signals["SimTime"])
+        if self._sim_offset is not None and (cs != self._sim_offset or sim < self._last_sim):
+            self._session_over = True  # the emulator restarted
+            return
+        self._last_sim = sim
+        origin = clk.arrived(time.time() - time.monotonic()) - (sim - cs) / self.speed
+        if self._origin is None:
+            log.info("fault clock: plant under control since t=%.3f s", cs)
+            self._sim_offset = cs
+        elif origin >= self._origin:
+            return
+        self._origin = origin
 
     def fault_time(self) -> float | None:
         if self._origin is None:

@@ -103,6 +103,8 @@ class Emulator:
         self._applied = (0.0, 0.0)
         self._last_index = 0
         self._clock: SimClock | None = None
+        self._epoch_offset = time.time() - time.monotonic()  # for frames' kernel timestamps
+        self._epoch_checked = time.monotonic()
         self._last_bus_pub = -math.inf
         self._last_mode = self.supervisor.mode
         self.control_start: float | None = None  # sim time of the first running command
@@ -177,7 +179,8 @@ class Emulator:
             self._cmd_seq += 1
         s = rec.frame.signals
         return Command(u1=float(s["Tf1_cmd"]), u2=float(s["Tf2_cmd"]),
-                       ctrl_state=int(s["CtrlState"]), t_rx=clock.sim(rec.rx_time),
+                       ctrl_state=int(s["CtrlState"]),
+                       t_rx=clock.sim(rec.arrived(self._epoch_offset)),
                        seq=self._cmd_seq)
 
     def _plant_command(self, t: float) -> None:
@@ -200,6 +203,9 @@ class Emulator:
             self.stop.set()
             return
         drain(self.bus, self.listener)
+        if tick.wake - self._epoch_checked > 1.0:  # a syscall each under UML: not every tick
+            self._epoch_offset = time.time() - time.monotonic()
+            self._epoch_checked = tick.wake
         st = self._catch_up(idx)
         self._plant_command(t)
         u = self.supervisor.update(t, self._command(self._clock), (st.x1, st.x2))

@@ -176,6 +176,20 @@ def test_latest_frames_keeps_newest_valid_and_counts_rejects() -> None:
     assert set(latest.latest()) == {"PlantTemps"}
 
 
+
+def test_arrival_is_the_receive_timestamp_unless_it_has_none_or_is_not_sane() -> None:
+    offset = 1000.0  # time.time() - time.monotonic(), as the daemons keep it
+    latest = LatestFrames(CODEC.decoder(("PlantTemps",)), clock=lambda: 50.0)
+    enc = CODEC.encoder("PlantTemps")
+    for ts, want in ((1049.7, 49.7),  # kernel stamp 0.3 s before the drain got to it
+                     (1050.5, 50.0),  # after it was processed: not sane, the drain's time
+                     (0.0, 50.0)):  # none
+        m = temps(enc, 10.0)
+        m.timestamp = ts
+        latest.on_message_received(m)
+        got = latest.get("PlantTemps")
+        assert got is not None and got.arrived(offset) == pytest.approx(want)
+
 def test_latest_frames_never_raises_into_the_notifier() -> None:
     latest = LatestFrames(CODEC.decoder())
     latest.on_message_received(object())  # type: ignore[arg-type]

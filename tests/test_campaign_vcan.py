@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 import rigproc
 
+from hil.campaign import load_trace
+
 pytestmark = pytest.mark.vcan
 
 FAULTS = """\
@@ -73,9 +75,17 @@ def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Pa
     # restarted controller resumes.
     # (From the kill, which hil up's supervisor makes at its tick, on its estimate of the
     # plant's clock: the lag is in the report.)
+    # The plant trips at the first tick it ran after the timeout: a tick it missed (the
+    # host took the guest's CPU) delays it, so the bound is on the ticks that ran.
     d = kill["detected"]
     assert d and d["by"] == "plant" and d["state"] == "WATCHDOG_TRIPPED"
-    assert 0.9 <= d["at_s"] <= 1.5, (d, kill.get("injection_lag_s"))
+    tr = load_trace(out / "01-kill_controller")
+    assert tr is not None
+    tf = tr["t"] - tr["control_start"]
+    t_kill = next(e["t"] for e in kill["injected_events"] if e["phase"] == "start")
+    t_kill -= tr["control_start"]
+    ran = int(((tf > t_kill) & (tf <= t_kill + d["at_s"] + 1e-6)).sum()) * STEP_S
+    assert d["at_s"] >= 0.9 and ran <= 1.5, (d, ran, kill.get("injection_lag_s"))
     assert kill["envelope_ok"] and kill["counters"]["watchdog_trips"] >= 1
     phases = [(e["kind"], e["phase"]) for e in kill["injected_events"]]
     assert phases == [("kill_controller", "start"), ("kill_controller", "end")]

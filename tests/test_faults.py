@@ -289,6 +289,50 @@ def test_delay_holds_frames_and_releases_them_in_time() -> None:
     assert sum(released) == 50 and jit.due(None) == []
 
 
+
+def _clock_pair(speed: float):
+    """A BusClock on one end of a virtual channel; a sender stamping frames as it likes."""
+    from hil.inject import BusClock
+
+    ch = f"clock-{time.monotonic_ns()}"
+    rx = can.Bus(interface="virtual", channel=ch)
+    tx = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
+    clock = BusClock(rx, CODEC, speed)
+    ses, clk = CODEC.encoder("PlantSession"), CODEC.encoder("PlantClock")
+
+    def send(sim: float, cs: float | None, arrived: float) -> None:
+        """PlantSession and PlantClock, arriving ``arrived`` s (wall) ago."""
+        for m in (ses.encode(SessionFlags=0 if cs is None else 1, ControlStart=cs or 0.0),
+                  clk.encode(ClockFlags=0, SimTime=sim, RxRejected=0)):
+            m.timestamp = time.time() - arrived
+            tx.send(m)
+        clock.poll()
+    return clock, send, (rx, tx)
+
+
+def test_bus_clock_uses_arrival_times_and_keeps_the_tightest_frame() -> None:
+    clock, send, buses = _clock_pair(speed=2.0)
+    try:
+        send(4.0, None, 0.0)
+        assert clock.fault_time() is None  # not under control yet
+        # Arrived 0.3 s before the poll got to it: the plant's clock has run on 0.6 s.
+        send(12.0, 10.0, 0.3)
+        assert clock.fault_time() == pytest.approx(2.6, abs=0.02)
+        assert clock.sim_time() == pytest.approx(12.6, abs=0.02)
+        # A frame held up on its way (it says less than the clock must be at): ignored.
+        send(12.0, 10.0, 0.0)
+        assert clock.fault_time() == pytest.approx(2.6, abs=0.02)
+        # One that came through quicker than the first: the estimate moves up to it.
+        send(13.0, 10.0, 0.0)
+        assert clock.fault_time() == pytest.approx(3.0, abs=0.02)
+        # The emulator restarted (its clock from 0): the fault time runs on, unmoved.
+        send(0.5, 0.2, 0.0)
+        send(9.0, 0.2, 0.0)
+        assert clock.fault_time() == pytest.approx(3.0, abs=0.02)
+    finally:
+        for b in buses:
+            b.shutdown()
+
 def test_babble_frames_garbage_and_valid_looking() -> None:
     garbage = babble_frames(CODEC, "PlantTemps", "garbage", seed=1)
     g = [next(garbage) for _ in range(100)]
