@@ -31,8 +31,31 @@ KILN_HIL_REQUIRE_SANDBOX=1 run_pytest .venv/bin/python -m pytest -m "not vcan" -
 echo "== vcan tests"
 if [[ -e /sys/class/net/vcan0 ]]; then
     KILN_HIL_REQUIRE_VCAN=1 run_pytest .venv/bin/python -m pytest -m vcan -q --durations=10 "$@"
-else
+elif [[ $# -gt 0 ]]; then
     echo "(no vcan0 on this kernel: running them inside the UML sandbox)"
     run_pytest .venv/bin/hil sandbox --timeout 1500 -- \
         .venv/bin/python -m pytest -m vcan -q -p no:cacheprovider --durations=10 "$@"
+else
+    # Two guests side by side, half the test files each (tests/conftest.py's
+    # KILN_HIL_SHARD): a guest has one CPU, the machine two.  Each one's output is
+    # printed when it ends; both must pass.
+    echo "(no vcan0 on this kernel: running them inside two UML sandboxes side by side)"
+    logs=$(mktemp -d /tmp/kiln-hil-vcan.XXXXXX)
+    pids=()
+    for k in 1 2; do
+        KILN_HIL_SHARD=$k/2 run_pytest .venv/bin/hil sandbox --timeout 1500 -- \
+            .venv/bin/python -m pytest -m vcan -q -p no:cacheprovider --durations=10 \
+            --basetemp="$logs/tmp-$k" >"$logs/shard-$k.log" 2>&1 &
+        pids+=($!)
+    done
+    rc=0
+    for k in 1 2; do
+        s=0
+        wait "${pids[$((k - 1))]}" || s=$?
+        echo "== vcan shard $k/2: exit $s ($logs/shard-$k.log)"
+        cat "$logs/shard-$k.log"
+        [[ $s -eq 0 ]] || rc=1
+    done
+    [[ $rc -ne 0 ]] || rm -rf "$logs"/tmp-*  # the runs' files, kept for a failure
+    exit $rc
 fi

@@ -1,0 +1,47 @@
+"""conftest's KILN_HIL_SHARD split: every test file in exactly one shard, balanced."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import rigproc
+from conftest import DEFAULT_WEIGHT_S, FILE_WEIGHT_S, parse_shard, shard_of_files
+
+
+def test_every_file_in_one_shard_heaviest_first_to_the_lightest() -> None:
+    files = [*FILE_WEIGHT_S, "test_new_vcan.py"]
+    for n in (1, 2, 3):
+        where = shard_of_files(files + files[:2], n)  # one entry per test, not per file
+        assert set(where) == set(files) and set(where.values()) <= set(range(n))
+        loads = [sum(FILE_WEIGHT_S.get(f, DEFAULT_WEIGHT_S) for f in files if where[f] == k)
+                 for k in range(n)]
+        # Greedy: no shard is heavier than another by more than its lightest file.
+        assert max(loads) - min(loads) <= max(FILE_WEIGHT_S.values()), loads
+    where = shard_of_files(files, 2)
+    assert where["test_up_vcan.py"] != where["test_telemetry_isolation_vcan.py"]
+    assert shard_of_files(list(reversed(files)), 2) == where  # the same in every process
+
+
+@pytest.mark.parametrize("text", ["0/2", "3/2", "1", "a/b", "1/0", ""])
+def test_bad_shard_is_a_usage_error(text: str) -> None:
+    with pytest.raises(pytest.UsageError, match="KILN_HIL_SHARD"):
+        parse_shard(text)
+
+
+def test_the_shards_of_the_vcan_suite_partition_it() -> None:
+    def collected(shard: str | None) -> list[str]:
+        env = {k: v for k, v in os.environ.items() if k != "KILN_HIL_SHARD"}
+        if shard:
+            env["KILN_HIL_SHARD"] = shard
+        res = subprocess.run([sys.executable, "-m", "pytest", "-m", "vcan", "--collect-only",
+                              "-q", "-p", "no:cacheprovider"], cwd=rigproc.ROOT, env=env,
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stdout + res.stderr
+        return [line for line in res.stdout.splitlines() if "::" in line]
+
+    whole, one, two = collected(None), collected("1/2"), collected("2/2")
+    assert one and two and not set(one) & set(two)
+    assert sorted(one + two) == sorted(whole)
