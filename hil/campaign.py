@@ -119,15 +119,16 @@ def load_fault_file(path: Path) -> list[str]:
 
 
 def run_up(name: str, out: Path, *, scenario: str, duration: float, speed: float,
-           faults: Sequence[str], config: Path | None, timeout: float) -> dict[str, Any]:
-    """``hil up`` (recorded, tapped) as a subprocess with these faults; its JSON report
-    plus wall time."""
+           faults: Sequence[str], config: Path | None, timeout: float,
+           up_args: Sequence[str] = ()) -> dict[str, Any]:
+    """``hil up`` (recorded, tapped) as a subprocess with these faults and ``up_args``;
+    its JSON report plus wall time."""
     run_dir = out / name
     run_dir.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", "up", "--bus", "native",
             "--scenario", scenario, "--duration", str(duration), "--speed", str(speed),
             "--record", str(run_dir / "run.rrd"), "--tap", "--run-dir", str(run_dir), "--json",
-            "--no-review"]  # the analysis here reads the files, not hil up's review
+            "--no-review", *up_args]  # the analysis here reads the files, not the review
     if config is not None:
         argv += ["--config", str(config)]
     for f in faults:
@@ -217,14 +218,18 @@ def recorder_counts(run_dir: Path, log_name: str = "recorder.log") -> dict[str, 
                     (int(g) for g in m.groups()), strict=True))
 
 
-def rrd_verify(rrd: Path) -> tuple[bool, str]:
+def rrd_verify(rrd: Path, *, footer: bool = True) -> tuple[bool, str]:
+    """``rerun rrd verify``: (passed, its last line).  ``footer`` False: a recording made
+    without its footer (``hil up --no-footer``), whose chunks are checked all the same."""
     from hil.cli.record import _rerun_cli
 
     if not rrd.exists():
         return False, "no recording"
+    argv = [_rerun_cli(), "rrd", "verify", *([] if footer else ["--check-footers=false"]),
+            str(rrd)]
     try:
-        res = subprocess.run([_rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True,
-                             text=True, timeout=300, check=False, stdin=subprocess.DEVNULL)
+        res = subprocess.run(argv, capture_output=True, text=True, timeout=300, check=False,
+                             stdin=subprocess.DEVNULL)
     except (OSError, subprocess.TimeoutExpired) as exc:
         return False, str(exc)
     text = (res.stdout + res.stderr).strip().splitlines()
@@ -374,15 +379,16 @@ def analyze_run(report: dict[str, Any], fault: str | None, *, rig: Any, codec: A
                        f"{cs:.2f} s of its new clock")
         res["recovery_s"] = round(cs, 3)
     # Recording.
+    footer = bool(report.get("record_footer", True))
     if f is not None and f.kind == "kill_recorder":
         # The killed recorder's file ends where it was killed (no footer, by design): the
         # replacement's file and counters are what must be complete.
-        ok_rrd, why = rrd_verify(run_dir / "run.2.rrd")
+        ok_rrd, why = rrd_verify(run_dir / "run.2.rrd", footer=footer)
         rc = recorder_counts(run_dir, "recorder.2.log")
         first_ok, _ = rrd_verify(run_dir / "run.rrd")
         res["recording_killed_file_verifies"] = first_ok
     else:
-        ok_rrd, why = rrd_verify(run_dir / "run.rrd")
+        ok_rrd, why = rrd_verify(run_dir / "run.rrd", footer=footer)
         rc = recorder_counts(run_dir)
     res["recording"] = {"verify_ok": ok_rrd, "verify": why, **(rc or {})}
     res["recording_complete"] = ok_rrd and rc is not None and rc["lost"] == 0

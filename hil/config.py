@@ -217,6 +217,7 @@ class TelemetrySection(_Strict):
     # recorder loses up to this much); shorter makes more, smaller chunks: a larger file
     # and a recorder whose memory grows faster (the .rrd footer indexes every chunk)
     record_flush_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)] = 30.0
+    record_footer: bool = True
 
 
 class Rig(_Strict):

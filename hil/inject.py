@@ -86,13 +86,20 @@ class BusClock:
     when the frame arrived (its kernel receive time, not the poll's, which comes up to
     a poll period late and later on a stalled CPU), so the tightest of them is kept.
     The fault time then runs on at ``speed`` through an emulator restart (whose new
-    session starts its clock from 0 again: its frames no longer refine it)."""
+    session starts its clock from 0 again: its frames no longer refine it).
 
-    def __init__(self, bus: can.BusABC, codec: Any, speed: float) -> None:
+    ``plant_origin``, where the emulator runs on this machine: the wall time of its sim
+    time 0 once known (its ready file), which makes the clock exact, however late the
+    frames arrive (a starved guest held one back by 1 s)."""
+
+    def __init__(self, bus: can.BusABC, codec: Any, speed: float, *,
+                 plant_origin: Callable[[], float | None] = lambda: None) -> None:
         from hil.bus import LatestFrames
 
         self.bus = bus
         self.speed = speed
+        self.plant_origin = plant_origin
+        self.exact = False
         self.listener = LatestFrames(codec.decoder(("PlantClock", "PlantSession")))
         self._origin: float | None = None  # monotonic s of fault time 0
         self._sim_offset: float | None = None  # plant sim time at fault time 0
@@ -114,13 +121,19 @@ class BusClock:
             self._session_over = True  # the emulator restarted
             return
         self._last_sim = sim
-        origin = clk.arrived(time.time() - time.monotonic()) - (sim - cs) / self.speed
+        epoch_offset = time.time() - time.monotonic()
         if self._origin is None:
             log.info("fault clock: plant under control since t=%.3f s", cs)
             self._sim_offset = cs
-        elif origin >= self._origin:
+        if not self.exact and (po := self.plant_origin()) is not None:
+            self.exact = True
+            self._origin = po - epoch_offset + cs / self.speed
+            log.info("fault clock: on the emulator's own clock")
+        if self.exact:
             return
-        self._origin = origin
+        origin = clk.arrived(epoch_offset) - (sim - cs) / self.speed
+        if self._origin is None or origin < self._origin:
+            self._origin = origin
 
     def fault_time(self) -> float | None:
         if self._origin is None:

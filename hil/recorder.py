@@ -456,10 +456,17 @@ def blueprint() -> rrb.Blueprint:
 # --------------------------------------------------------------------------- running
 
 
-def open_recording(out: Path, *, extra_sinks: Iterable[Any] = ()) -> rr.RecordingStream:
-    """A recording stream (not the global one) writing to ``out`` plus ``extra_sinks``."""
+def open_recording(out: Path, *, footer: bool = True,
+                   extra_sinks: Iterable[Any] = ()) -> rr.RecordingStream:
+    """A recording stream (not the global one) writing to ``out`` plus ``extra_sinks``.
+
+    ``footer``: end the file with rerun's footer, an index of every chunk for fast random
+    access, which the encoder keeps in memory until the file is closed (it grows with the
+    chunk count: see docs/telemetry.md).  Without it the file is a valid .rrd all the same;
+    ``rerun rrd optimize`` adds one later."""
     rec = rr.RecordingStream(APPLICATION_ID)
-    rec.set_sinks(rr.FileSink(str(out)), *extra_sinks, default_blueprint=blueprint())
+    rec.set_sinks(rr.FileSink(str(out), write_footer=footer), *extra_sinks,
+                  default_blueprint=blueprint())
     return rec
 
 

@@ -342,11 +342,32 @@ def _supervise(proc: subprocess.Popen[bytes], run_dir: Path, tails: list[_Tail],
     return None
 
 
+def guest_cpu(cpu: int | None, allowed: set[int] | None = None) -> int | None:
+    """The host CPU to pin the guest to: ``cpu`` if given (-1: none, the guest's host
+    threads float), else this process's only allowed CPU or the highest of several.
+
+    The guest has one emulated CPU but runs as several host threads and processes;
+    left to float, the host scheduler moves them between CPUs, and with two guests side
+    by side their control loops skipped 25-45 % of their cycles against 1-2 % pinned.
+    """
+    allowed = set(os.sched_getaffinity(0)) if allowed is None else allowed
+    if cpu is None:
+        return max(allowed)
+    if cpu == -1:
+        return None
+    if cpu not in allowed:
+        raise SandboxError(f"--cpu {cpu}: not one of this process's CPUs "
+                           f"({', '.join(map(str, sorted(allowed)))})")
+    return cpu
+
+
 def run_in_sandbox(cmd: list[str], *, cwd: Path | None = None,
                    env: dict[str, str] | None = None, timeout: float | None = None,
                    mem: str = "1500M", channels: tuple[str, ...] = ("vcan0",),
-                   uml: str | Path | None = None) -> int:
+                   uml: str | Path | None = None, cpu: int | None = None) -> int:
     """Run ``cmd`` inside a UML guest with vcan ``channels`` up; return its exit status.
+
+    The guest is pinned to one host CPU (:func:`guest_cpu`).
 
     ``cwd`` defaults to the current directory and ``env`` to ``os.environ`` (so a
     venv's python works inside), plus ``KILN_HIL_SANDBOX=1`` and
@@ -360,6 +381,7 @@ def run_in_sandbox(cmd: list[str], *, cwd: Path | None = None,
     work_dir = Path.cwd() if cwd is None else Path(cwd)
     merged_env = payload_env(env)
     check_command(cmd, merged_env, work_dir)
+    pin = guest_cpu(cpu)
     run_dir = Path(tempfile.mkdtemp(prefix="kiln-hil-sandbox-", dir=_run_dir_base()))
     try:
         plan = GuestPlan(run_dir=run_dir,
@@ -367,12 +389,13 @@ def run_in_sandbox(cmd: list[str], *, cwd: Path | None = None,
                          optional_modules=tuple(kernel / m for m in OPTIONAL_MODULES),
                          channels=tuple(channels), cwd=work_dir.resolve(), env=merged_env,
                          cmd=tuple(cmd))
-        return _boot(binary, plan, mem=mem, timeout=timeout)
+        return _boot(binary, plan, mem=mem, timeout=timeout, cpu=pin)
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
 
 
-def _boot(binary: Path, plan: GuestPlan, *, mem: str, timeout: float | None) -> int:
+def _boot(binary: Path, plan: GuestPlan, *, mem: str, timeout: float | None,
+          cpu: int | None = None) -> int:
     run_dir = plan.run_dir
     init = run_dir / "init.sh"
     init.write_text(render_init(plan))
@@ -382,10 +405,12 @@ def _boot(binary: Path, plan: GuestPlan, *, mem: str, timeout: float | None) -> 
     console = run_dir / "console.log"
     tails = [_Tail(run_dir / "stdout", sys.stdout), _Tail(run_dir / "stderr", sys.stderr)]
     deadline = None if timeout is None else time.monotonic() + timeout
-    log.debug("booting sandbox %s: %s", umid, shlex.join(argv))
+    log.debug("booting sandbox %s on CPU %s: %s", umid, cpu, shlex.join(argv))
     with console.open("wb") as log_file, _Signals().installed() as signals:
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log_file,
-                                stderr=subprocess.STDOUT, start_new_session=True)
+                                stderr=subprocess.STDOUT, start_new_session=True,
+                                preexec_fn=None if cpu is None else (
+                                    lambda: os.sched_setaffinity(0, {cpu})))
         try:
             stopped = _supervise(proc, run_dir, tails, deadline, signals)
         finally:

@@ -227,7 +227,8 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
 
 def run_soak(*, out: Path, speed: float, scenario: str = SCENARIO,
              duration: float = DURATION_S, every: float = EVERY_S, config: Path | None = None,
-             where: str = "", command: str = "hil soak") -> tuple[dict[str, Any], str]:
+             where: str = "", command: str = "hil soak", footer: bool = False,
+             ) -> tuple[dict[str, Any], str]:
     from hil.campaign import run_up
     from hil.config import load_rig
 
@@ -235,11 +236,12 @@ def run_soak(*, out: Path, speed: float, scenario: str = SCENARIO,
     faults = schedule(duration, every=every)
     out.mkdir(parents=True, exist_ok=True)
     rep = run_up("soak", out, scenario=scenario, duration=duration, speed=speed, faults=faults,
-                 config=config, timeout=1.5 * duration / speed + 600)
+                 config=config, timeout=1.5 * duration / speed + 600,
+                 up_args=() if footer else ("--no-footer",))
     meta = {"scenario": scenario, "duration_s": duration, "speed": speed, "every_s": every,
             "fault_s": FAULT_S, "fault_list": faults, "date": time.strftime("%Y-%m-%d %H:%M"),
             "where": where, "command": command,
-            "stale_timeout_s": rig.controller.stale_timeout_s}
+            "stale_timeout_s": rig.controller.stale_timeout_s, "footer": footer}
     (Path(rep["run_dir"]) / "up-report.json").write_text(
         json.dumps({"report": rep, "meta": meta}, indent=2, default=str) + "\n")
     return reanalyze(out, config=config)

@@ -260,7 +260,10 @@ class Emulator:
             self._last_bus_pub = t
             self._publish("bus", t, **self.counters())
         if idx == 0 and self.ready_file is not None:
-            write_atomic(self.ready_file, f"{time.time()}\n")
+            # The wall time of sim time 0 (tick 0's deadline), exactly: a local supervisor
+            # times its faults on it (hil.inject.BusClock), tests their kills.
+            origin = time.time() - (time.monotonic() - self._clock.start)
+            write_atomic(self.ready_file, f"{origin:.6f}\n")
             log.info("emulator ready: broadcasting on %s", self.bus.channel_info)
         self._last_index = idx + 1
         h = self._heat = self._fault_heat(tf, u) if self.faults else u

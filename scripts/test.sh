@@ -31,19 +31,25 @@ KILN_HIL_REQUIRE_SANDBOX=1 run_pytest .venv/bin/python -m pytest -m "not vcan" -
 echo "== vcan tests"
 if [[ -e /sys/class/net/vcan0 ]]; then
     KILN_HIL_REQUIRE_VCAN=1 run_pytest .venv/bin/python -m pytest -m vcan -q --durations=10 "$@"
-elif [[ $# -gt 0 ]]; then
-    echo "(no vcan0 on this kernel: running them inside the UML sandbox)"
-    run_pytest .venv/bin/hil sandbox --timeout 1500 -- \
-        .venv/bin/python -m pytest -m vcan -q -p no:cacheprovider --durations=10 "$@"
 else
-    # Two guests side by side, half the test files each (tests/conftest.py's
-    # KILN_HIL_SHARD): a guest has one CPU, the machine two.  Each one's output is
-    # printed when it ends; both must pass.
-    echo "(no vcan0 on this kernel: running them inside two UML sandboxes side by side)"
+    # This process's CPUs: two or more, and no test arguments -> two guests side by side,
+    # half the test files each (tests/conftest.py's KILN_HIL_SHARD), each pinned to a CPU
+    # of its own (hil sandbox --cpu: unpinned, their host threads share the CPUs and their
+    # control loops skipped 25-45 % of their cycles; pinned, 1-2 %).
+    read -r -a cpus <<<"$(.venv/bin/python -c 'import os; print(*sorted(os.sched_getaffinity(0)))')"
+    if [[ $# -gt 0 || ${#cpus[@]} -lt 2 ]]; then
+        echo "(no vcan0 on this kernel: running them inside the UML sandbox)"
+        run_pytest .venv/bin/hil sandbox --timeout 1500 -- \
+            .venv/bin/python -m pytest -m vcan -q -p no:cacheprovider --durations=10 "$@"
+        exit
+    fi
+    echo "(no vcan0 on this kernel: running them inside two UML sandboxes side by side," \
+         "on CPUs ${cpus[0]} and ${cpus[1]})"
     logs=$(mktemp -d /tmp/kiln-hil-vcan.XXXXXX)
     pids=()
     for k in 1 2; do
-        KILN_HIL_SHARD=$k/2 run_pytest .venv/bin/hil sandbox --timeout 1500 -- \
+        KILN_HIL_SHARD=$k/2 run_pytest \
+            .venv/bin/hil sandbox --cpu "${cpus[$((k - 1))]}" --timeout 1500 -- \
             .venv/bin/python -m pytest -m vcan -q -p no:cacheprovider --durations=10 \
             --basetemp="$logs/tmp-$k" >"$logs/shard-$k.log" 2>&1 &
         pids+=($!)

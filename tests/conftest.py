@@ -68,6 +68,7 @@ def parse_shard(text: str) -> tuple[int, int]:
     return k - 1, n
 
 
+@pytest.hookimpl(trylast=True)  # after -m/-k deselection: the shards split what runs
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     # Every vcan-marked test gets the vcan fixture, so none can forget it.
     for item in items:

@@ -290,14 +290,14 @@ def test_delay_holds_frames_and_releases_them_in_time() -> None:
 
 
 
-def _clock_pair(speed: float):
+def _clock_pair(speed: float, plant_origin=lambda: None):
     """A BusClock on one end of a virtual channel; a sender stamping frames as it likes."""
     from hil.inject import BusClock
 
     ch = f"clock-{time.monotonic_ns()}"
     rx = can.Bus(interface="virtual", channel=ch)
     tx = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
-    clock = BusClock(rx, CODEC, speed)
+    clock = BusClock(rx, CODEC, speed, plant_origin=plant_origin)
     ses, clk = CODEC.encoder("PlantSession"), CODEC.encoder("PlantClock")
 
     def send(sim: float, cs: float | None, arrived: float) -> None:
@@ -329,6 +329,24 @@ def test_bus_clock_uses_arrival_times_and_keeps_the_tightest_frame() -> None:
         send(0.5, 0.2, 0.0)
         send(9.0, 0.2, 0.0)
         assert clock.fault_time() == pytest.approx(3.0, abs=0.02)
+    finally:
+        for b in buses:
+            b.shutdown()
+
+
+def test_bus_clock_on_the_emulators_own_origin_is_exact() -> None:
+    # The plant's sim time 0 was 6 s ago (wall) at 2x: its clock reads 12 s now, whatever
+    # its frames say; the fault time counts from ControlStart (10 s).
+    origin: list[float] = []
+    clock, send, buses = _clock_pair(2.0, plant_origin=lambda: origin[0] if origin else None)
+    try:
+        send(11.0, 10.0, 0.0)  # a frame held up on its way (1 s of sim); no origin yet
+        assert not clock.exact and clock.fault_time() == pytest.approx(1.0, abs=0.02)
+        origin.append(time.time() - 6.0)
+        send(11.0, 10.0, 0.0)
+        assert clock.exact and clock.fault_time() == pytest.approx(2.0, abs=0.02)
+        send(13.0, 10.0, 0.0)  # a frame "ahead" of it does not move it
+        assert clock.sim_time() == pytest.approx(12.0, abs=0.02)
     finally:
         for b in buses:
             b.shutdown()

@@ -15,6 +15,7 @@ import zlib
 from pathlib import Path
 
 import pytest
+import rerun_bindings
 
 from hil import CONFIG_DIR
 from hil.recorder import (
@@ -53,23 +54,25 @@ def peer_config(tmp_path: Path) -> Path:
     return path
 
 
-def verify(rrd: Path) -> None:
-    res = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True,
-                         timeout=30)
+def verify(rrd: Path, *, footer: bool = True) -> None:
+    res = subprocess.run([str(RERUN), "rrd", "verify",
+                          *([] if footer else ["--check-footers=false"]), str(rrd)],
+                         capture_output=True, text=True, timeout=30)
     assert res.returncode == 0, res.stdout + res.stderr
 
 
 class RecorderProcess:
     """`hil record` as a subprocess, ready once its ready-file exists."""
 
-    def __init__(self, tmp_path: Path, cfg: Path) -> None:
+    def __init__(self, tmp_path: Path, cfg: Path, *, footer: bool = True) -> None:
         self.out = tmp_path / "run.rrd"
         self.ready = tmp_path / "ready"
         self.err = tmp_path / "record.log"
         with self.err.open("w") as err:
             self.proc = subprocess.Popen(
                 [sys.executable, "-c", HIL, "record", "--out", str(self.out),
-                 "--zenoh", str(cfg), "--ready-file", str(self.ready)],
+                 "--zenoh", str(cfg), "--ready-file", str(self.ready),
+                 *([] if footer else ["--no-footer"])],
                 stderr=err, env={**os.environ, "CI": "1"})
         deadline = time.monotonic() + 20
         while not self.ready.exists():
@@ -207,9 +210,10 @@ def test_trim_counts_the_memory_it_gives_back() -> None:
 # --------------------------------------------------------------------------- end to end
 
 
-def test_record_end_to_end(tmp_path: Path) -> None:
+@pytest.mark.parametrize("footer", [True, False], ids=["footer", "no-footer"])
+def test_record_end_to_end(tmp_path: Path, footer: bool) -> None:
     cfg = peer_config(tmp_path)
-    recorder = RecorderProcess(tmp_path, cfg)
+    recorder = RecorderProcess(tmp_path, cfg, footer=footer)
     try:
         with open_session(cfg, role="plant") as s:
             plant = Telemetry(s, rig="kiln", source="plant")
@@ -238,7 +242,8 @@ def test_record_end_to_end(tmp_path: Path) -> None:
         recorder.kill()
     assert rc == 0, log
     assert "336 recorded, 0 lost, 3 malformed" in log, log
-    verify(recorder.out)
+    verify(recorder.out, footer=footer)  # without its footer, every chunk still checked
+    assert rerun_bindings.check_for_rrd_footer(str(recorder.out)) is footer
     counts = {e: s[0].size for e, s in read_scalars(recorder.out, [
         "/plant/state/dT1", "/plant/state/watchdog", "/plant/bus/rx_ok",
         "/controller/state/ref1", "/controller/state/D/3"]).items()}

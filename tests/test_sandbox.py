@@ -16,13 +16,14 @@ import subprocess
 import sys
 import textwrap
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from hil.errors import SandboxError
-from hil.sandbox import INSTALL_HINT, find_uml, run_in_sandbox
+from hil.sandbox import INSTALL_HINT, find_uml, guest_cpu, run_in_sandbox
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -171,6 +172,37 @@ def test_two_sandboxes_at_once() -> None:
         t.join()
     assert results == [0, 0]
 
+
+
+def test_guest_cpu_choice() -> None:
+    assert guest_cpu(None, {0, 1}) == 1 and guest_cpu(None, {3}) == 3
+    assert guest_cpu(0, {0, 1}) == 0 and guest_cpu(-1, {0, 1}) is None
+    with pytest.raises(SandboxError, match=r"--cpu 5: not one of this process's CPUs \(0, 1\)"):
+        guest_cpu(5, {0, 1})
+
+
+def test_the_guest_runs_pinned_to_its_cpu() -> None:
+    cpu = min(os.sched_getaffinity(0))
+    result: list[int] = []
+    t = threading.Thread(target=lambda: result.append(
+        run_in_sandbox(["sleep", "6"], timeout=60, cpu=cpu)))
+    t.start()
+    mine = f"umid=kiln-hil-{os.getpid()}-".encode()
+    seen: dict[int, str] = {}
+    deadline = time.monotonic() + 30
+    while t.is_alive() and time.monotonic() < deadline and len(seen) < 2:
+        for proc in Path("/proc").iterdir():
+            try:
+                if proc.name.isdigit() and mine in (proc / "cmdline").read_bytes():
+                    status = (proc / "status").read_text()
+                    seen[int(proc.name)] = re.search(r"Cpus_allowed_list:\s*(\S+)",
+                                                     status).group(1)  # type: ignore[union-attr]
+            except OSError:
+                continue
+        time.sleep(0.2)
+    t.join()
+    assert result == [0]
+    assert seen and set(seen.values()) == {str(cpu)}, seen
 
 def test_cli_streams_live_and_forwards_sigterm() -> None:
     """Output arrives while the guest runs; SIGTERM stops the payload (status 143)."""

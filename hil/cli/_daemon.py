@@ -30,7 +30,8 @@ def add_common(p: argparse.ArgumentParser, *, default_scenario: str = "paper-set
     p.add_argument("--rig", dest="rig_name", metavar="NAME", help="rig name for telemetry")
     p.add_argument("--no-telemetry", action="store_true", help="do not publish over Zenoh")
     p.add_argument("--ready-file", type=Path, metavar="PATH",
-                   help="write this file once running (for supervisors)")
+                   help="write this file once running (for supervisors); the emulator's "
+                   "holds the wall time (epoch s) of its sim time 0")
     p.add_argument("--summary", type=Path, metavar="FILE.json",
                    help="write counters and timing statistics here at exit")
     p.add_argument("--standby", action="store_true",

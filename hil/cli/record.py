@@ -39,6 +39,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="write each entity's samples at least every S wall seconds (what a "
                    "killed recorder loses; shorter: a larger file and faster-growing memory; "
                    "default 30, 1 with --live)")
+    p.add_argument("--no-footer", dest="footer", action="store_false",
+                   help="no footer (rerun's index of every chunk) at the end of the file: "
+                   "the recorder's memory stays flat over hours instead of growing with the "
+                   "chunks written; `rerun rrd optimize` adds one later")
     p.add_argument("--standby", action="store_true",
                    help="load everything, then wait for SIGUSR1 before opening the Zenoh "
                    "session and the file (a warm replacement for a recorder that is killed: "
@@ -169,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
             viewer = LiveViewer()
             if viewer.url:
                 print(f"live web viewer: {viewer.url}", flush=True)
-        rec = open_recording(args.out, extra_sinks=[viewer.sink] if viewer else [])
+        rec = open_recording(args.out, footer=args.footer,
+                             extra_sinks=[viewer.sink] if viewer else [])
         flush_s = args.flush_s or (LIVE_FLUSH_S if args.live else DEFAULT_FLUSH_S)
         stats = run_recorder(session, rec=rec, rig=rig, stop=stop, on_ready=ready,
                              flush_s=flush_s)

@@ -18,7 +18,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="run a command in a User-Mode Linux guest that has vcan0",
         description="Run CMD in a User-Mode Linux guest that sees the host's files and has "
         "vcan0 up (for kernels without CAN). Exits with CMD's status.",
-        usage="hil sandbox [--mem 1500M] [--timeout S] [--channel vcan0] [--] CMD ...",
+        usage="hil sandbox [--mem 1500M] [--timeout S] [--channel vcan0] [--cpu N] [--] CMD ...",
     )
     p.add_argument("--mem", default=DEFAULT_MEM,
                    help=f"guest memory, UML syntax (default {DEFAULT_MEM})")
@@ -26,6 +26,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="kill the guest after S seconds, boot included (default: none)")
     p.add_argument("--channel", action="append", dest="channels", metavar="NAME",
                    help="vcan interface to create in the guest; repeatable (default vcan0)")
+    p.add_argument("--cpu", type=int, default=None, metavar="N",
+                   help="host CPU to pin the guest to; -1: none (default: this process's "
+                   "only CPU, or its highest)")
     p.add_argument("command", nargs=argparse.REMAINDER, help="the command to run")
     p.set_defaults(func=run)
 
@@ -40,4 +43,5 @@ def run(args: argparse.Namespace) -> int:
     if not cmd:
         raise SandboxError("no command given: hil sandbox [--] CMD ...")
     channels = tuple(args.channels or ["vcan0"])
-    return run_in_sandbox(cmd, timeout=args.timeout, mem=args.mem, channels=channels)
+    return run_in_sandbox(cmd, timeout=args.timeout, mem=args.mem, channels=channels,
+                          cpu=args.cpu)

@@ -32,6 +32,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="no run: the report again from the soak run in --out")
     p.add_argument("--every", type=float, default=None, metavar="S",
                    help="a 10 s fault every S simulated s (default 120)")
+    p.add_argument("--footer", action="store_true",
+                   help="end the recording with rerun's footer (its chunk index, which the "
+                   "recorder keeps in memory until the end); by default a soak records "
+                   "without it, as hil up --no-footer")
     p.set_defaults(func=run)
 
 
@@ -62,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     command = "hil " + " ".join(a for a in sys.argv[1:])
     res, md = soak.run_soak(out=out, speed=speed, scenario=scenario, duration=duration,
                             every=every, config=args.config, command=command,
-                            where=where)
+                            where=where, footer=args.footer)
     return _write(out, res, md, as_json=args.json)
 
 

@@ -18,6 +18,7 @@ import json
 import logging
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -52,6 +53,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="simulated seconds of control (default: the scenario's duration_s)")
     p.add_argument("--record", type=Path, metavar="FILE.rrd", help="record the run to Rerun")
     p.add_argument("--live", action="store_true", help="also show the recording live")
+    p.add_argument("--no-footer", dest="footer", action="store_false", default=None,
+                   help="record without the footer (the chunk index the recorder keeps in "
+                   "memory until the end): for long runs; default telemetry.record_footer")
     p.add_argument("--tap", action="store_true",
                    help="also run the passive bus tap (decoded frames into the recording, "
                    "raw trace to <run-dir>/bus.log)")
@@ -224,7 +228,9 @@ def run(args: argparse.Namespace) -> int:
                                    "--zenoh", str(zenoh_config_path(rig)),
                                    "--ready-file", str(run_dir / "recorder.ready"),
                                    "--flush-s", str(record_flush_s(rig, live=args.live)),
-                                   *(["--live"] if args.live else [])], run_dir,
+                                   *(["--live"] if args.live else []),
+                                   *([] if record_footer(rig, args) else ["--no-footer"])],
+                      run_dir,
                       nice=TELEMETRY_NICE)
             sup.start(r, ready_timeout=ready_timeout)
         if args.tap:
@@ -243,18 +249,13 @@ def run(args: argparse.Namespace) -> int:
                    run_dir)
         ct.argv = [*ct.argv, "--ready-file", str(ct.ready_file), "--summary",
                    str(ct.summary_file), *(["--force"] if args.force else [])]
-        # Either order works (the controller waits for the plant's frames), so the two
-        # start together and their start-up costs overlap.
-        sup.start_all([em, ct], ready_timeout=ready_timeout)
-        print(f"rig up: {sc.name} at {args.speed:g}x on {channel} ({mode}); logs in {run_dir}",
-              file=sys.stderr)
-        prog = Progress(duration, args.speed)
         from hil.faults import SUPERVISOR_KINDS
 
         own = [f for f in args.faults if f.kind in SUPERVISOR_KINDS]
-
-        sample_memory(force=True)
         if own:
+            # Ready before the control starts: its bus, its clock and its telemetry take
+            # seconds to open on a loaded guest (14 s once, past a fault due at 7.5 s), and
+            # the warm replacements' start-up overlaps the daemons' own, not the control.
             injector = Injector(own, sup, rig=rig, args=args, channel=channel, py=py,
                                 run_dir=run_dir, children={
                                     "emulator": em, "controller": ct,
@@ -263,7 +264,14 @@ def run(args: argparse.Namespace) -> int:
                                 ready_timeout=ready_timeout)
             injectors.append(injector)
             injector.prepare()
-
+        # Either order works (the controller waits for the plant's frames), so the two
+        # start together and their start-up costs overlap.
+        sup.start_all([em, ct], ready_timeout=ready_timeout)
+        print(f"rig up: {sc.name} at {args.speed:g}x on {channel} ({mode}); logs in {run_dir}",
+              file=sys.stderr)
+        prog = Progress(duration, args.speed)
+        sample_memory(force=True)
+        if own:
             def tick() -> None:
                 prog()
                 injector.tick()
@@ -302,6 +310,8 @@ def run(args: argparse.Namespace) -> int:
     if injectors:
         report["faults"] = injectors[0].report()
     report["memory"] = mem.report(warm_s=MEMORY_WARM_S)
+    if rec is not None:
+        report["record_footer"] = record_footer(rig, args)
     ctl = report.get("controller")
     if isinstance(ctl, dict) and ctl.get("first_control_wall"):
         report["time_to_first_control_s"] = ctl["first_control_wall"] - t_start
@@ -331,6 +341,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {failure}", file=sys.stderr)
         return stop.exit_code or 1
     return 0
+
+
+def record_footer(rig: Rig, args: argparse.Namespace) -> bool:
+    """Whether the recording ends with its footer: --no-footer, else the rig file's."""
+    return rig.telemetry.record_footer if args.footer is None else args.footer
 
 
 def record_flush_s(rig: Rig, *, live: bool) -> float:
@@ -372,6 +387,16 @@ def _print_report(report: dict, *, as_json: bool) -> None:
               f"{report['time_to_first_control_s']:.2f} s; wall time {report['wall_s']:.1f} s")
 
 
+def _read_origin(ready_file: Path) -> Callable[[], float | None]:
+    """The emulator's sim-time origin (wall s) from its ready file, None until written."""
+    def read() -> float | None:
+        try:
+            return float(ready_file.read_text())
+        except (OSError, ValueError):
+            return None
+    return read
+
+
 class Injector:
     """``hil up``'s own faults: SIGKILL and restart a daemon, start and stop a babbling
     node; timed by the plant's clock read off the bus (:class:`hil.inject.BusClock`),
@@ -402,7 +427,8 @@ class Injector:
         self.bus = open_bus(interface=rig.bus.interface, channel=channel, bitrate=rig.bus.bitrate,
                             extra={"can_filters": [{"can_id": i, "can_mask": 0x7FF,
                                                     "extended": False} for i in ids]})
-        self.clock = BusClock(self.bus, codec, args.speed)
+        self.clock = BusClock(self.bus, codec, args.speed,
+                              plant_origin=_read_origin(self.children["emulator"].ready_file))
         self.tel = (open_telemetry(rig, role="campaign", source="campaign")
                     if rig.telemetry.enabled else None)
         self.injected: list[dict[str, object]] = []
