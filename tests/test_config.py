@@ -244,3 +244,16 @@ def test_hil_up_gives_the_recorder_the_rig_files_flush_or_1_s_live(tmp_path):
     assert record_flush_s(rig, live=False) == 12.5
     assert record_flush_s(rig, live=True) == 1.0
     assert record_flush_s(load_rig(), live=False) == 30.0
+
+
+def test_hil_up_records_with_the_footer_unless_told_not_to(tmp_path):
+    import argparse
+
+    from hil.cli.up import record_footer
+
+    off = load_rig(write(tmp_path, {"telemetry": {"record_footer": False}}, "rig.toml"))
+    assert record_footer(load_rig(), argparse.Namespace(footer=None)) is True
+    assert record_footer(load_rig(), argparse.Namespace(footer=False)) is False  # --no-footer
+    assert record_footer(off, argparse.Namespace(footer=None)) is False
+    with pytest.raises(ConfigError, match=r"telemetry\.record_footer"):
+        load_rig(write(tmp_path, {"telemetry": {"record_footer": "maybe"}}, "rig.toml"))
