@@ -14,6 +14,7 @@ import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 
 def rss_kib(pid: int) -> int | None:
@@ -63,8 +64,10 @@ class Series:
     samples: list[tuple[float, int]] = field(default_factory=list)
 
     def summary(self, *, warm_s: float) -> dict[str, object]:
-        """First, last and peak RSS in MiB, and the growth from the first sample and from
-        the first one at least ``warm_s`` after it (start-up allocations done)."""
+        """First, last and peak RSS in MiB, and the growth from the first sample, from
+        the first one at least ``warm_s`` after it (start-up allocations done) and over
+        the second half of the span (a leak keeps growing there; a high-water mark
+        reached early does not)."""
         if not self.samples:
             return {"pid": self.pid, "samples": 0}
         t0, first = self.samples[0]
@@ -81,6 +84,9 @@ class Series:
             out["warm_s"] = warm_s
             out["rss_warm_MiB"] = round(warm * mib, 2)
             out["growth_after_warm_MiB"] = round((last - warm) * mib, 2)
+        span = self.samples[-1][0] - t0
+        mid = next(kib for t, kib in self.samples if t - t0 >= span / 2)
+        out["growth_second_half_MiB"] = round((last - mid) * mib, 2)
         return out
 
 
@@ -108,6 +114,14 @@ class MemoryLog:
                 s = Series(name, pid)
                 self.series.append(s)
             s.samples.append((now, kib))
+
+    def write_csv(self, path: Path) -> None:
+        """Every sample: ``name,pid,t_s,rss_kib`` (t from the first sample of all)."""
+        t0 = min((s.samples[0][0] for s in self.series if s.samples), default=0.0)
+        with path.open("w") as fh:
+            fh.write("name,pid,t_s,rss_kib\n")
+            for s in self.series:
+                fh.writelines(f"{s.name},{s.pid},{t - t0:.1f},{kib}\n" for t, kib in s.samples)
 
     def report(self, *, warm_s: float = 30.0) -> dict[str, list[dict[str, object]]]:
         """``name -> [summary of each process of that name, in start order]``."""

@@ -183,15 +183,16 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
              f"**{'PASS' if not res['violations'] else 'FAIL'}**.", "",
              "## Resident memory (MiB)", "",
              f"| process | start | after {warm_s:g} s | end | peak | growth | "
-             f"growth after {warm_s:g} s |",
-             "|---|---|---|---|---|---|---|"]
+             f"growth after {warm_s:g} s | growth in the second half |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, series in (res.get("memory") or {}).items():
         for s in series:
             if not s.get("samples"):
                 continue
             lines.append(f"| {name} | {s['rss_start_MiB']:.1f} | {s.get('rss_warm_MiB', '-')} "
                          f"| {s['rss_end_MiB']:.1f} | {s['rss_peak_MiB']:.1f} | "
-                         f"{s['growth_MiB']:+.2f} | {s.get('growth_after_warm_MiB', '-')} |")
+                         f"{s['growth_MiB']:+.2f} | {s.get('growth_after_warm_MiB', '-')} | "
+                         f"{s.get('growth_second_half_MiB', '-')} |")
     o = res["overruns"]
     cn = res.get("controller_not_running") or {}
     b = res["bus"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -51,6 +52,7 @@ def test_growth_of_a_child_is_measured() -> None:
         assert s["samples"] == 2
         assert 38.0 <= s["growth_MiB"] <= 48.0, s
         assert s["growth_after_warm_MiB"] == 0.0  # the warm sample is the last one
+        assert s["growth_second_half_MiB"] == 0.0  # so is the one at mid-span
         assert s["rss_peak_MiB"] == s["rss_end_MiB"] > s["rss_start_MiB"]
     finally:
         p.stdin.close()
@@ -75,6 +77,22 @@ def test_a_restarted_process_starts_a_new_series() -> None:
         for p in (a, b):
             p.kill()
             p.wait()
+
+
+def test_second_half_growth_and_the_csv(tmp_path: Path) -> None:
+    from hil.memory import Series
+
+    s = Series("recorder", 7, [(100.0, 1024), (110.0, 3072), (120.0, 4096), (130.0, 5120),
+                               (140.0, 5120)])
+    sm = s.summary(warm_s=10.0)
+    assert (sm["growth_after_warm_MiB"], sm["growth_second_half_MiB"]) == (2.0, 1.0)
+    mem = MemoryLog()
+    mem.series.append(s)
+    mem.write_csv(tmp_path / "m.csv")
+    lines = (tmp_path / "m.csv").read_text().splitlines()
+    assert lines[0] == "name,pid,t_s,rss_kib" and lines[1:3] == ["recorder,7,0.0,1024",
+                                                                   "recorder,7,10.0,3072"]
+    assert len(lines) == 6
 
 
 def test_trim_heap_gives_a_fragmented_heap_back() -> None:

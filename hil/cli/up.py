@@ -310,6 +310,7 @@ def run(args: argparse.Namespace) -> int:
     if injectors:
         report["faults"] = injectors[0].report()
     report["memory"] = mem.report(warm_s=MEMORY_WARM_S)
+    mem.write_csv(run_dir / "memory.csv")
     if rec is not None:
         report["record_footer"] = record_footer(rig, args)
     ctl = report.get("controller")
