@@ -342,9 +342,32 @@ def _supervise(proc: subprocess.Popen[bytes], run_dir: Path, tails: list[_Tail],
     return None
 
 
-def guest_cpu(cpu: int | None, allowed: set[int] | None = None) -> int | None:
+def guests_per_cpu() -> dict[int, int]:
+    """How many running sandboxes (UML processes with a ``umid=kiln-hil-`` argument) are
+    pinned to each single host CPU."""
+    count: dict[int, int] = {}
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+            if not any(a.startswith(b"umid=kiln-hil-") for a in argv):
+                continue
+            cpus = next(line.split(":", 1)[1].strip() for line in
+                        (proc / "status").read_text().splitlines()
+                        if line.startswith("Cpus_allowed_list:"))
+        except (OSError, StopIteration):
+            continue
+        if cpus.isdigit():
+            count[int(cpus)] = count.get(int(cpus), 0) + 1
+    return count
+
+
+def guest_cpu(cpu: int | None, allowed: set[int] | None = None,
+              busy: dict[int, int] | None = None) -> int | None:
     """The host CPU to pin the guest to: ``cpu`` if given (-1: none, the guest's host
-    threads float), else this process's only allowed CPU or the highest of several.
+    threads float), else of this process's allowed CPUs the one fewest other sandboxes
+    are pinned to (``busy``; the highest of those).
 
     The guest has one emulated CPU but runs as several host threads and processes;
     left to float, the host scheduler moves them between CPUs, and with two guests side
@@ -352,7 +375,8 @@ def guest_cpu(cpu: int | None, allowed: set[int] | None = None) -> int | None:
     """
     allowed = set(os.sched_getaffinity(0)) if allowed is None else allowed
     if cpu is None:
-        return max(allowed)
+        busy = guests_per_cpu() if busy is None else busy
+        return min(allowed, key=lambda c: (busy.get(c, 0), -c))
     if cpu == -1:
         return None
     if cpu not in allowed:

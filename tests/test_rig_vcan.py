@@ -205,17 +205,23 @@ def test_controller_killed_the_plant_watchdog_cuts_the_heat(fault_run: FaultRun)
     print(f"\nwatchdog seen on the bus {seen:.3f} s (sim) after the last HeatCmd "
           f"(timeout {WATCHDOG} s)")
     assert WATCHDOG - 0.05 <= seen <= WATCHDOG + 0.1 + 0.35
-    # Until the second controller commands: heat off (PlantMode 2), delivered heat decaying.
+    # Until the second controller commands: heat off (PlantMode 2), delivered heat decaying
+    # (on the bus), as the heat sources' first-order lags do (in the trace), for however
+    # long the new controller took to start.
     resumed = next(ts for ts, s in status
                    if ts > trip and s["PlantMode"] == PlantMode.RUNNING)
     off = [s for ts, s in status if trip <= ts < resumed]
     assert len(off) >= 10 and all(s["PlantMode"] == PlantMode.WATCHDOG_TRIPPED for s in off)
     for ch in ("Tf1_act", "Tf2_act"):
         v = [s[ch] for s in off]
-        assert all(b <= a for a, b in itertools.pairwise(v)) and v[-1] < 0.5 * v[0], ch
+        assert all(b <= a for a, b in itertools.pairwise(v)) and v[-1] < v[0], ch
     tr = f.trace
     tripped = tr["mode"] == PlantMode.WATCHDOG_TRIPPED
     assert tripped.any() and np.all(tr["u1"][tripped] == 0) and np.all(tr["u2"][tripped] == 0)
+    t = tr["t"][tripped]
+    for w, tau in zip(("w1", "w2"), load_scenario("paper-set1").plant.tau_a, strict=True):
+        got, want = tr[w][tripped], tr[w][tripped][0] * np.exp(-(t - t[0]) / tau)
+        assert np.allclose(got, want, rtol=1e-3), (w, t[-1] - t[0], got[-1], want[-1])
     assert f.emu_summary["watchdog_trips"] == 1
 
 

@@ -24,6 +24,7 @@ import pytest
 
 from hil.errors import SandboxError
 from hil.sandbox import INSTALL_HINT, find_uml, guest_cpu, run_in_sandbox
+from hil.sandbox import guests_per_cpu as sandbox_guests_per_cpu
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -175,7 +176,9 @@ def test_two_sandboxes_at_once() -> None:
 
 
 def test_guest_cpu_choice() -> None:
-    assert guest_cpu(None, {0, 1}) == 1 and guest_cpu(None, {3}) == 3
+    assert guest_cpu(None, {0, 1}, {}) == 1 and guest_cpu(None, {3}, {3: 2}) == 3
+    assert guest_cpu(None, {0, 1}, {1: 1}) == 0  # the CPU another sandbox is not on
+    assert guest_cpu(None, {0, 1, 2}, {0: 1, 1: 1, 2: 2}) == 1
     assert guest_cpu(0, {0, 1}) == 0 and guest_cpu(-1, {0, 1}) is None
     with pytest.raises(SandboxError, match=r"--cpu 5: not one of this process's CPUs \(0, 1\)"):
         guest_cpu(5, {0, 1})
@@ -203,6 +206,24 @@ def test_the_guest_runs_pinned_to_its_cpu() -> None:
     t.join()
     assert result == [0]
     assert seen and set(seen.values()) == {str(cpu)}, seen
+
+
+def test_two_sandboxes_at_once_go_to_different_cpus() -> None:
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one CPU: nothing to choose")  # this machine and CI have two
+    threads = [threading.Thread(target=run_in_sandbox, args=(["sleep", "6"],),
+                                kwargs={"timeout": 60}) for _ in range(2)]
+    threads[0].start()
+    deadline = time.monotonic() + 20
+    while not sandbox_guests_per_cpu() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    first = sandbox_guests_per_cpu()
+    threads[1].start()
+    time.sleep(3)
+    both = sandbox_guests_per_cpu()
+    for t in threads:
+        t.join()
+    assert len(first) == 1 and len(both) == 2, (first, both)
 
 def test_cli_streams_live_and_forwards_sigterm() -> None:
     """Output arrives while the guest runs; SIGTERM stops the payload (status 143)."""

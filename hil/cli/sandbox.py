@@ -27,8 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--channel", action="append", dest="channels", metavar="NAME",
                    help="vcan interface to create in the guest; repeatable (default vcan0)")
     p.add_argument("--cpu", type=int, default=None, metavar="N",
-                   help="host CPU to pin the guest to; -1: none (default: this process's "
-                   "only CPU, or its highest)")
+                   help="host CPU to pin the guest to; -1: none (default: of this "
+                   "process's CPUs, the one the fewest other sandboxes are pinned to)")
     p.add_argument("command", nargs=argparse.REMAINDER, help="the command to run")
     p.set_defaults(func=run)
 
