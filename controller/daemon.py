@@ -27,7 +27,7 @@ import can
 from controller.kiln import ControlOutput
 from controller.output import SAT_CLAMPED, SAT_NONFINITE, safe_command
 from hil import build
-from hil.bus import LatestFrames, Received, drain
+from hil.bus import EpochOffset, LatestFrames, Received, drain
 from hil.codec import Codec
 from hil.config import Rig, Scenario
 from hil.daemon import StopFlag, write_atomic, write_json
@@ -109,8 +109,7 @@ class Controller:
         self._r = (math.nan, math.nan)
         self._override = False
         self._mono0 = time.monotonic()
-        self._epoch_offset = time.time() - time.monotonic()
-        self._epoch_checked = -math.inf
+        self._epoch = EpochOffset()
         self._loop: FixedRateLoop | None = None
         self._last_timing_pub = -math.inf
         self._ready = False
@@ -153,7 +152,7 @@ class Controller:
     # ------------------------------------------------------------------ time
     def rx_mono(self, rec: Received) -> float:
         """When a frame arrived, on the monotonic clock (:meth:`Received.arrived`)."""
-        return rec.arrived(self._epoch_offset)
+        return rec.arrived(self._epoch.value)
 
     def plant_time(self, now: float) -> float:
         """Simulated time on the plant's clock, extrapolated from its last PlantClock frame."""
@@ -231,9 +230,7 @@ class Controller:
     def _tick(self, tick: Tick) -> None:
         drain(self.bus, self.listener)
         now = tick.wake
-        if now - self._epoch_checked > 1.0:  # a syscall each under UML: not every cycle
-            self._epoch_offset = time.time() - time.monotonic()
-            self._epoch_checked = now
+        self._epoch.refresh(now)
         t = self.plant_time(now)
         temps = self.listener.get("PlantTemps")
         u1 = u2 = 0.0

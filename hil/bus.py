@@ -163,6 +163,23 @@ class Received:
         return self.rx_time
 
 
+class EpochOffset:
+    """``time.time() - time.monotonic()``, for :meth:`Received.arrived`: read again at most
+    once a second (two syscalls, 20 us each under UML: not every cycle), so that a step of
+    the wall clock is followed."""
+
+    def __init__(self) -> None:
+        self.value = time.time() - time.monotonic()
+        self._checked = time.monotonic()
+
+    def refresh(self, now: float) -> float:
+        """The offset, read again if ``now`` (monotonic) is a second past the last read."""
+        if now - self._checked > 1.0:
+            self.value = time.time() - time.monotonic()
+            self._checked = now
+        return self.value
+
+
 class LatestFrames(can.Listener):
     """Keeps the newest valid frame per ID and counts rejects by kind.
 

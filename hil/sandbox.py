@@ -343,8 +343,8 @@ def _supervise(proc: subprocess.Popen[bytes], run_dir: Path, tails: list[_Tail],
 
 
 def guests_per_cpu() -> dict[int, int]:
-    """How many running sandboxes (UML processes with a ``umid=kiln-hil-`` argument) are
-    pinned to each single host CPU."""
+    """How many host processes of running sandboxes (a guest is several: UML processes
+    with a ``umid=kiln-hil-`` argument) are pinned to each single host CPU."""
     count: dict[int, int] = {}
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
@@ -366,8 +366,8 @@ def guests_per_cpu() -> dict[int, int]:
 def guest_cpu(cpu: int | None, allowed: set[int] | None = None,
               busy: dict[int, int] | None = None) -> int | None:
     """The host CPU to pin the guest to: ``cpu`` if given (-1: none, the guest's host
-    threads float), else of this process's allowed CPUs the one fewest other sandboxes
-    are pinned to (``busy``; the highest of those).
+    threads float), else of this process's allowed CPUs the one with the fewest sandbox
+    processes pinned to it (``busy``, :func:`guests_per_cpu`; the highest of those).
 
     The guest has one emulated CPU but runs as several host threads and processes;
     left to float, the host scheduler moves them between CPUs, and with two guests side

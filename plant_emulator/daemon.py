@@ -20,7 +20,7 @@ from pathlib import Path
 
 import can
 
-from hil.bus import LatestFrames, drain
+from hil.bus import EpochOffset, LatestFrames, drain
 from hil.codec import Codec
 from hil.config import Rig, Scenario
 from hil.daemon import SimClock, StopFlag, write_atomic, write_json
@@ -103,8 +103,7 @@ class Emulator:
         self._applied = (0.0, 0.0)
         self._last_index = 0
         self._clock: SimClock | None = None
-        self._epoch_offset = time.time() - time.monotonic()  # for frames' kernel timestamps
-        self._epoch_checked = time.monotonic()
+        self._epoch = EpochOffset()  # for frames' kernel timestamps
         self._last_bus_pub = -math.inf
         self._last_mode = self.supervisor.mode
         self.control_start: float | None = None  # sim time of the first running command
@@ -180,7 +179,7 @@ class Emulator:
         s = rec.frame.signals
         return Command(u1=float(s["Tf1_cmd"]), u2=float(s["Tf2_cmd"]),
                        ctrl_state=int(s["CtrlState"]),
-                       t_rx=clock.sim(rec.arrived(self._epoch_offset)),
+                       t_rx=clock.sim(rec.arrived(self._epoch.value)),
                        seq=self._cmd_seq)
 
     def _plant_command(self, t: float) -> None:
@@ -203,9 +202,7 @@ class Emulator:
             self.stop.set()
             return
         drain(self.bus, self.listener)
-        if tick.wake - self._epoch_checked > 1.0:  # a syscall each under UML: not every tick
-            self._epoch_offset = time.time() - time.monotonic()
-            self._epoch_checked = tick.wake
+        self._epoch.refresh(tick.wake)
         st = self._catch_up(idx)
         self._plant_command(t)
         u = self.supervisor.update(t, self._command(self._clock), (st.x1, st.x2))

@@ -190,6 +190,16 @@ def test_arrival_is_the_receive_timestamp_unless_it_has_none_or_is_not_sane() ->
         got = latest.get("PlantTemps")
         assert got is not None and got.arrived(offset) == pytest.approx(want)
 
+def test_epoch_offset_is_read_again_at_most_once_a_second() -> None:
+    from hil.bus import EpochOffset
+
+    e = EpochOffset()
+    e.value = 0.0  # as if the wall clock had stepped since
+    start = e._checked
+    assert e.refresh(start + 0.5) == 0.0  # within the second: not read again
+    assert e.refresh(start + 1.5) == pytest.approx(time.time() - time.monotonic(), abs=0.01)
+
+
 def test_latest_frames_never_raises_into_the_notifier() -> None:
     latest = LatestFrames(CODEC.decoder())
     latest.on_message_received(object())  # type: ignore[arg-type]

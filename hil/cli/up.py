@@ -271,15 +271,12 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         prog = Progress(duration, args.speed)
         sample_memory(force=True)
-        if own:
-            def tick() -> None:
-                prog()
-                injector.tick()
-                sample_memory()
-        else:
-            def tick() -> None:
-                prog()
-                sample_memory()
+
+        def tick() -> None:
+            prog()
+            for inj in injectors:
+                inj.tick()
+            sample_memory()
         dead = sup.watch(tick=tick)
         while dead is not None and injectors and injectors[0].absorb(dead):
             dead = sup.watch(tick=tick)
