@@ -63,13 +63,17 @@ def controller_fields(i: int) -> dict[str, object]:
 
 
 def start_recorder(cfg: Path, out: Path, ready: Path, log: Path,
-                   flush_s: float | None = None) -> subprocess.Popen:
-    """`hil record --out OUT [--flush-s S]` on the Zenoh config ``cfg``, once subscribed."""
+                   flush_s: float | None = None, *, extra: tuple[str, ...] = (),
+                   env: dict[str, str] | None = None, prelude: str = "") -> subprocess.Popen:
+    """`hil record --out OUT [--flush-s S] EXTRA` on the Zenoh config ``cfg`` (``env``
+    added to the environment, the Python ``prelude`` run first), once subscribed."""
     with log.open("w") as err:
-        rec = subprocess.Popen([sys.executable, "-c", HIL, "--log-level", "WARNING", "record",
+        rec = subprocess.Popen([sys.executable, "-c", prelude + HIL, "--log-level", "WARNING",
+                                "record",
                                 "--out", str(out), "--zenoh", str(cfg), "--ready-file",
-                                str(ready), *(["--flush-s", str(flush_s)] if flush_s else [])],
-                               stderr=err, env={**os.environ, "CI": "1"})
+                                str(ready), *(["--flush-s", str(flush_s)] if flush_s else []),
+                                *extra],
+                               stderr=err, env={**os.environ, "CI": "1", **(env or {})})
     while not ready.exists():
         if rec.poll() is not None:
             raise SystemExit(f"recorder exited with {rec.returncode} (log: {log})")

@@ -37,6 +37,7 @@ import logging
 import math
 import random
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -93,6 +94,8 @@ CONFIG_EXAMPLES = 300  # per file kind (rig, scenario)
 ZENOH_MALFORMED = 500
 Q_W = 0.5  # the DBC's resolution of the heat flows
 CTRL_LINE = re.compile(r"t=(-?[\d.]+) s: state (\w+) -> (\w+) \(fault (\w+)\)")
+TRIP_LINE = re.compile(r"t=(-?[\d.]+) s: command watchdog tripped "
+                       r"\(no valid command for ([\d.]+) s\)")
 
 
 def load_fault_file(path: Path) -> list[str]:
@@ -118,6 +121,54 @@ def load_fault_file(path: Path) -> list[str]:
 # ----------------------------------------------------------------------------- one run
 
 
+#: Wall s a stopped ``hil up`` gets to stop its daemons and close its recording.
+CHILD_STOP_S = 120.0
+
+
+def run_child(argv: Sequence[str], *, stderr: Any, timeout: float) -> tuple[int, bytes]:
+    """Run ``argv`` (its own session) to the end: (exit code, stdout); -1 on timeout.
+
+    Interrupted (Ctrl-C, or SIGTERM while this runs), it passes one SIGINT on and waits
+    up to CHILD_STOP_S for the child to stop cleanly -- `hil up` then stops its
+    daemons and flushes its recording -- instead of killing it as ``subprocess.run``
+    does, then re-raises.  Its own session: a terminal's Ctrl-C reaches it only once.
+    """
+    proc = subprocess.Popen(list(argv), stdout=subprocess.PIPE, stderr=stderr,
+                            stdin=subprocess.DEVNULL, cwd=PROJECT_ROOT, start_new_session=True)
+    old = _term_as_interrupt()
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+        return proc.returncode, out
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        return -1, out
+    except KeyboardInterrupt:
+        log.warning("campaign: interrupted: stopping pid %d (at most %.0f s)", proc.pid,
+                    CHILD_STOP_S)
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=CHILD_STOP_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+        raise
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+def _term_as_interrupt() -> Any:
+    """SIGTERM raises KeyboardInterrupt (in the main thread); returns the old handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def on_term(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, on_term)
+
+
 def run_up(name: str, out: Path, *, scenario: str, duration: float, speed: float,
            faults: Sequence[str], config: Path | None, timeout: float,
            up_args: Sequence[str] = ()) -> dict[str, Any]:
@@ -136,12 +187,8 @@ def run_up(name: str, out: Path, *, scenario: str, duration: float, speed: float
     t0 = time.monotonic()
     log.info("campaign: %s: %s", name, " ".join(argv[3:]))
     with (run_dir / "up.log").open("wb") as err:
-        try:
-            res = subprocess.run(argv, stdout=subprocess.PIPE, stderr=err, timeout=timeout,
-                                 stdin=subprocess.DEVNULL, check=False, cwd=PROJECT_ROOT)
-            rc, stdout = res.returncode, res.stdout.decode(errors="replace")
-        except subprocess.TimeoutExpired as exc:
-            rc, stdout = -1, (exc.stdout or b"").decode(errors="replace")
+        rc, out_b = run_child(argv, stderr=err, timeout=timeout)
+        stdout = out_b.decode(errors="replace")
     try:
         report = json.loads(stdout[stdout.index("{"):]) if "{" in stdout else {}
     except ValueError:
@@ -172,6 +219,19 @@ def controller_transitions(run_dir: Path) -> list[tuple[float, str, str]]:
             m = CTRL_LINE.search(line)
             if m:
                 out.append((float(m.group(1)), m.group(3), m.group(4)))
+    return sorted(out)
+
+
+def watchdog_trips(run_dir: Path) -> list[tuple[float, float]]:
+    """(plant time, seconds since the last valid command) of every watchdog trip in the
+    emulator's logs: how long the plant really went without a command, which a kill's
+    time does not say (a starved controller may have sent its last one earlier)."""
+    out = []
+    for f in sorted(run_dir.glob("emulator*.log")):
+        for line in f.read_text(errors="replace").splitlines():
+            m = TRIP_LINE.search(line)
+            if m:
+                out.append((float(m.group(1)), float(m.group(2))))
     return sorted(out)
 
 
@@ -210,12 +270,18 @@ def recorder_counts(run_dir: Path, log_name: str = "recorder.log") -> dict[str, 
         return None
     m = None
     for line in f.read_text(errors="replace").splitlines():
-        m = re.search(r"recorder: (\d+) samples received, (\d+) recorded, (\d+) lost, "
-                      r"(\d+) malformed", line) or m
+        m = _RECORDER_LINE.search(line) or m
     if m is None:
         return None
-    return dict(zip(("received", "recorded", "lost", "malformed"),
-                    (int(g) for g in m.groups()), strict=True))
+    return {k: int(v) for k, v in m.groupdict().items() if v is not None}
+
+
+#: The recorder's last line (hil.recorder.Recorder.finish); older ones lack the optional
+#: parts.
+_RECORDER_LINE = re.compile(
+    r"recorder: (?P<received>\d+) samples received, (?P<recorded>\d+) recorded, "
+    r"(?P<lost>\d+) lost(?: \((?P<lost_at_end>\d+) at the end\))?, (?P<malformed>\d+) "
+    r"malformed(?:.*?, (?P<untallied>\d+) left without a tally)?")
 
 
 def rrd_verify(rrd: Path, *, footer: bool = True) -> tuple[bool, str]:
@@ -356,6 +422,11 @@ def analyze_run(report: dict[str, Any], fault: str | None, *, rig: Any, codec: A
                 if det is None or t_p < det["at_s"]:
                     det = {"by": "plant", "at_s": round(t_p, 3),
                            "state": names.get(int(mode[sel][0]), "?"), "fault_code": None}
+                    if det["state"] == "WATCHDOG_TRIPPED":
+                        t_trip = float(tf[sel][0]) + cs
+                        near = [(abs(x - t_trip), y) for x, y in watchdog_trips(run_dir)
+                                if abs(x - t_trip) < 0.02]  # its tick's line (2 ticks)
+                        det["silent_s"] = min(near)[1] if near else None
         res["detected"] = det
     # Deviation from the baseline and recovery.
     if f is not None and baseline is not None and f.kind != "kill_emulator":
@@ -753,6 +824,8 @@ def markdown(result: dict[str, Any]) -> str:
         d = r.get("detected")
         det = (f"{d['by']}, {d['at_s']:.2f} s, {d['state']}"
                + (f"/{d['fault_code']}" if d.get("fault_code") else "")) if d else "no"
+        if d and d.get("silent_s") is not None:
+            det += f", {d['silent_s']:.2f} s after the last command"
         if r.get("injection_lag_s") is not None:
             det += f" (injected {r['injection_lag_s']:.2f} s late)"
         c = r.get("counters", {})

@@ -46,6 +46,25 @@ class StopFlag:
         return 128 + self.signal if self.signal else 0
 
 
+#: The niceness the recorder and the tap run at, at least (however they are started):
+#: when CPU is short (one emulated CPU in the sandbox), the daemons' loops, their
+#: telemetry senders and Zenoh's threads must win, never the telemetry's consumers.
+TELEMETRY_NICE = 10
+
+
+def lower_priority(nice: int, who: str) -> None:
+    """Run at niceness ``nice`` at least (never raised back).  Linux keeps niceness per
+    thread: called first, before the process starts any thread, so that all of them
+    inherit it.  0 keeps what the process was started with."""
+    try:
+        now = os.getpriority(os.PRIO_PROCESS, 0)
+        if nice > now:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            log.info("%s: running at nice %d (was %d)", who, nice, now)
+    except OSError as exc:
+        log.warning("%s: cannot set nice %d: %s", who, nice, exc.strerror)
+
+
 def write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
     tmp.write_text(text)

@@ -8,8 +8,9 @@ Samples are buffered per entity and written with ``send_columns``, one chunk per
 entity every ``flush_s`` (or ``chunk_rows`` rows): the .rrd encoder indexes every chunk
 it writes for the file's footer and keeps that index in memory to the end, so the
 chunk count sets how the recorder's memory grows over a run (and much of the file
-size).  ``seq`` gaps are counted as lost samples; malformed payloads are skipped and
-counted.
+size).  ``seq`` gaps are counted as lost samples, and so are the samples a publisher's
+closing tally (:data:`hil.telemetry.TALLY_STREAM`) says it sent after the last that
+arrived; malformed payloads are skipped and counted.
 """
 
 from __future__ import annotations
@@ -29,12 +30,28 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from hil.sandbox import in_guest
+
+# rerun's native module allocates with mimalloc, which gives freed pages back to the OS
+# only a while after they are freed (MIMALLOC_PURGE_DELAY, ms; 1000 in rerun 0.41).  In the
+# recorder they were in effect never given back: its RssAnon grew 31-67 MiB/h under 1,000
+# samples/s on the host (10 and 100 ms no better), and with 0 (at once) it is flat, for 3 %
+# more CPU (`benchmarks/bench_recorder_memory.py`, docs/telemetry.md).  Not in the UML
+# sandbox: its guest kernel is not preemptible, every page given back is a stall of the one
+# CPU the emulator and the controller share with the recorder, and with 0 the controller's
+# heat commands came late enough to trip the plant's watchdog in each of three runs (none
+# in three without).  mimalloc reads it when rerun is first loaded, so it is set before; a
+# value set by the user is kept.
+if not in_guest():
+    os.environ.setdefault("MIMALLOC_PURGE_DELAY", "0")
+
 import rerun as rr
 import rerun.blueprint as rrb
 import zenoh
 
 from hil.memory import rss_kib, trim_heap
-from hil.telemetry import KEY_PREFIX, rig_selector, split_key
+from hil.telemetry import KEY_PREFIX, TALLY_STREAM, key_expr, rig_selector, split_key
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +65,10 @@ CHUNK_ROWS = 4096  # a column this long is written at once (rerun's own batcher'
 _FLUSH_CHECK_S = 0.5
 #: wall s between two trims of the C heap (hil.memory.trim_heap), after a write
 TRIM_S = 30.0
+#: On stop: take in what is still on its way for at most DRAIN_S (wall s), until every
+#: publisher seen has left and nothing came for DRAIN_QUIET_S.  A recorder last in line
+#: for the CPU can be seconds behind the publishers when it is told to stop.
+DRAIN_S, DRAIN_QUIET_S = 10.0, 0.3
 
 
 class MalformedSample(ValueError):
@@ -56,12 +77,17 @@ class MalformedSample(ValueError):
 
 @dataclass
 class RecorderStats:
-    """What a recorder saw; ``lost`` counts ``seq`` gaps plus recorder-side overflow."""
+    """What a recorder saw.  ``lost``: samples missing in ``seq`` gaps and, by the
+    publishers' closing tallies, after the last that arrived (``lost_at_end`` of them);
+    ``overflow``: dropped by the recorder itself; ``untallied``: publishers that left
+    without a tally (killed, or their link stuck), whose losses at the end are unknown."""
 
     received: int = 0
     recorded: int = 0
     malformed: int = 0
     lost: int = 0
+    lost_at_end: int = 0
+    untallied: int = 0
     overflow: int = 0
     missed_at_start: int = 0
     restarts: int = 0
@@ -219,12 +245,16 @@ class Recorder:
         self._paths: dict[tuple[str, tuple[str, ...]], str] = {}
         self._seq: dict[str, int] = {}
         self._last_t: dict[str, float] = {}
+        self._untallied: set[str] = set()  # sources with samples since their last tally
         self.say = _RateLimited()
         self.vanished = threading.Event()
+        self.present: set[str] = set()  # publishers (sources) whose token is alive
+        self.last_arrival = -math.inf  # clock() of the latest sample handed in
 
     # -- any thread ---------------------------------------------------------
 
     def on_sample(self, key: str, payload: bytes) -> None:
+        self.last_arrival = self.clock()
         if len(self._pending) >= self.max_pending:
             self.stats.overflow += 1
             self.say("overflow", logging.ERROR, "recorder: backlog of %d samples, dropping",
@@ -271,17 +301,25 @@ class Recorder:
             sent += 1
         return sent
 
+    def drained(self) -> bool:
+        """Every publisher seen has left and nothing has come for DRAIN_QUIET_S."""
+        return not self.present and self.clock() - self.last_arrival >= DRAIN_QUIET_S
+
     def finish(self) -> RecorderStats:
         """Final pump and flush; stores the counters as the ``recorder`` property."""
         self.pump()
+        for source in sorted(self._untallied - self.present):
+            self.stats.untallied += 1
+            log.warning("recorder: publisher %s left without its tally (killed, or its link "
+                        "stuck): samples it lost at the end cannot be counted", source)
         self.flush()
         self.rec.send_property("recorder", rr.AnyValues(**self.stats.summary()))
         s = self.stats
-        msg = ("recorder: %d samples received, %d recorded, %d lost, %d malformed, "
-               "%d missed before start, %d publisher restarts; heap trimmed %dx, %.1f MiB "
-               "given back")
-        args = (s.received, s.recorded, s.lost + s.overflow, s.malformed, s.missed_at_start,
-                s.restarts, s.trims, s.trimmed_kib / 1024)
+        msg = ("recorder: %d samples received, %d recorded, %d lost (%d at the end), "
+               "%d malformed, %d missed before start, %d publisher restarts, %d left without "
+               "a tally; heap trimmed %dx, %.1f MiB given back")
+        args = (s.received, s.recorded, s.lost + s.overflow, s.lost_at_end, s.malformed,
+                s.missed_at_start, s.restarts, s.untallied, s.trims, s.trimmed_kib / 1024)
         bad = s.lost or s.overflow or s.sink_errors
         log.log(logging.ERROR if bad else logging.INFO, msg, *args)
         return s
@@ -293,6 +331,9 @@ class Recorder:
         try:
             _, source, stream = split_key(key)
             t, seq, fields = parse_sample(payload)
+            if stream == TALLY_STREAM:
+                self._tally(source, t, fields)
+                return
             if stream == "events":
                 text, level = event_text(fields)
                 rows: list[tuple[str, Value]] = [(self._path(source, (stream,)), text)]
@@ -309,12 +350,40 @@ class Recorder:
             return
         self._count_seq(key, seq)
         self._last_t[source] = t
+        self._untallied.add(source)
         now = self.clock()
         for path, v in rows:
             col = self._column(path, "text" if isinstance(v, str) else "scalar")
             col.append(now, t, v, levels[0] if levels else "INFO")
             self.stats.samples[path] = self.stats.samples.get(path, 0) + 1
         self.stats.recorded += 1
+
+    def _tally(self, source: str, t: float, fields: dict[str, object]) -> None:
+        """A publisher's last word: compare what it sent on each stream with what came."""
+        sent = fields.get("sent")
+        if not isinstance(sent, dict) or not all(
+                isinstance(n, int) and not isinstance(n, bool) and n >= 0
+                for n in sent.values()):
+            raise MalformedSample(f"tally of {source}: 'sent' must map streams to counts")
+        short: list[str] = []
+        for stream, n in sorted(sent.items()):
+            last = self._seq.get(key_expr(rig=self.rig, source=source, stream=stream))
+            missing = n - (last + 1) if last is not None else 0
+            if missing > 0:
+                self.stats.lost += missing
+                self.stats.lost_at_end += missing
+                short.append(f"the last {missing} of {n} on {stream}")
+        self._untallied.discard(source)
+        self.stats.recorded += 1
+        total = sum(sent.values())
+        if short:
+            text = f"publisher {source}: {total} samples sent; never arrived: {', '.join(short)}"
+            log.error("recorder: %s", text)
+        else:
+            text = f"publisher {source}: {total} samples sent, the last of each arrived"
+            log.info("recorder: %s", text)
+        self._column(RECORDER_EVENTS, "text").append(self.clock(), t, text,
+                                                     "ERROR" if short else "INFO")
 
     def _path(self, source: str, parts: tuple[str, ...]) -> str:
         path = self._paths.get((source, parts))
@@ -362,6 +431,7 @@ class Recorder:
     def _presence_event(self, key: str, *, alive: bool) -> None:
         source = key.rsplit("/", 1)[-1]
         what = "joined" if alive else "left"
+        (self.present.add if alive else self.present.discard)(source)
         log.info("recorder: publisher %s %s", source, what)
         t = self._last_t.get(source, max(self._last_t.values(), default=0.0))
         self._column(RECORDER_EVENTS, "text").append(self.clock(), t,
@@ -456,6 +526,14 @@ def blueprint() -> rrb.Blueprint:
 # --------------------------------------------------------------------------- running
 
 
+def warm_up() -> None:
+    """Do ahead what :func:`open_recording` costs the first time in a process: building
+    the blueprint loads rerun's blueprint code (2.5 s of CPU in the UML guest, 0.5 s on
+    the host; then nothing).  A standby recorder does it before it stands by, so that
+    once released it is recording in a fraction of that."""
+    blueprint()
+
+
 def open_recording(out: Path, *, footer: bool = True,
                    extra_sinks: Iterable[Any] = ()) -> rr.RecordingStream:
     """A recording stream (not the global one) writing to ``out`` plus ``extra_sinks``.
@@ -472,8 +550,12 @@ def open_recording(out: Path, *, footer: bool = True,
 
 def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
                  stop: threading.Event, on_ready: Callable[[], None] | None = None,
-                 flush_s: float = DEFAULT_FLUSH_S) -> RecorderStats:
+                 flush_s: float = DEFAULT_FLUSH_S, hurry: threading.Event | None = None,
+                 drain_s: float = DRAIN_S) -> RecorderStats:
     """Record ``kiln-hil/<rig>/**`` into ``rec`` until ``stop`` is set; returns the counters.
+
+    Once stopped, it takes in what is still on its way (:meth:`Recorder.drained`, for at
+    most ``drain_s``; at once when ``hurry`` is set) before it writes the rest and ends.
 
     Each entity's samples are written (to the stream and through to disk) once the
     oldest has waited ``flush_s`` s or there are ``CHUNK_ROWS`` of them, and all at
@@ -514,6 +596,7 @@ def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
                 if time.monotonic() >= next_trim:
                     _trim(recorder)
                     next_trim = time.monotonic() + TRIM_S
+        _drain(recorder, drain_s, hurry)
     finally:
         for s in (sub, token_sub):
             try:
@@ -524,6 +607,27 @@ def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
         _flush_sinks(rec, recorder, timeout=10.0)
         rec.disconnect()
     return stats
+
+
+def _drain(recorder: Recorder, drain_s: float, hurry: threading.Event | None) -> None:
+    deadline = time.monotonic() + drain_s
+    recorder.pump()
+    if recorder.drained():
+        return
+    log.info("recorder: taking in what is on its way (%s; at most %.0f s, signal again to "
+             "stop now)", _still(recorder), drain_s)
+    hurry = hurry or threading.Event()
+    while time.monotonic() < deadline and not hurry.is_set():
+        hurry.wait(0.05)
+        recorder.pump()
+        if recorder.drained():
+            return
+    log.warning("recorder: stopped with %s", _still(recorder))
+
+
+def _still(recorder: Recorder) -> str:
+    names = ", ".join(sorted(recorder.present))
+    return f"{names} still publishing" if names else "samples still arriving"
 
 
 def _trim(recorder: Recorder) -> None:

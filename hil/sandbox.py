@@ -189,6 +189,11 @@ halt
 """
 
 
+def in_guest() -> bool:
+    """Whether this process runs inside the sandbox (its payload's environment says so)."""
+    return os.environ.get("KILN_HIL_SANDBOX") == "1"
+
+
 def payload_env(env: Mapping[str, str] | None) -> dict[str, str]:
     """The payload's environment: ``env`` (default the caller's) plus the sandbox flags.
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 from collections import Counter
 from pathlib import Path
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from hil.faults import parse_fault
+from hil.memory import WARM_S, MemoryLog
 
 SCENARIO = "paper-set2"
 DURATION_S = 3600.0
@@ -115,6 +117,42 @@ def counter_gaps(bus_log: Path, codec: Any, windows: list[tuple[float, float]]
             "first_losses_at_s": first_out}
 
 
+_PUBLISHED = re.compile(r"telemetry [^/\s]+/(\w+): (?:(\d+) samples lost \((\d+) published\)"
+                        r"|(\d+) samples published, none lost here)")
+
+
+def telemetry_published(run_dir: Path) -> dict[str, dict[str, int]]:
+    """Per source, what its Telemetry said at close (``published``, ``dropped`` in its
+    own queue), from the daemons' and the tap's logs: what the recorder should have got."""
+    out: dict[str, dict[str, int]] = {}
+    for name in ("emulator.log", "controller.log", "tap.log"):
+        f = run_dir / name
+        if not f.exists():
+            continue
+        for m in _PUBLISHED.finditer(f.read_text(errors="replace")):
+            lost, pub, clean = m.group(2), m.group(3), m.group(4)
+            out[m.group(1)] = {"published": int(pub or clean), "dropped": int(lost or 0)}
+    return out
+
+
+def _published_line(pub: dict[str, dict[str, int]], rec: dict[str, Any]) -> str:
+    if not pub:
+        return "- published: no publisher's count in the logs"
+    total = sum(p["published"] for p in pub.values())
+    parts = ", ".join(f"{k} {p['published']} ({p['dropped']} dropped in its queue)"
+                      for k, p in sorted(pub.items()))
+    line = f"- published (each publisher's own count at close): {parts}; {total} in all"
+    if all(isinstance(rec.get(k), int) for k in ("received", "lost", "untallied")):
+        # A tally that arrived counts as received but is not in ``published``; every
+        # publisher has left by the end of the run.
+        tallies = len(pub) - rec["untallied"]
+        missing = total - (rec["received"] - tallies) - rec["lost"]
+        line += (f"; never received, nor counted lost by the recorder: {missing} (on their "
+                 f"way when it stopped; {tallies} of {len(pub)} tallies arrived)")
+    return line
+
+
+
 def analyze(report: dict[str, Any], faults: list[str], *, rig: Any, codec: Any,
             duration: float) -> dict[str, Any]:
     """The soak's figures from the run's report and files."""
@@ -145,6 +183,7 @@ def analyze(report: dict[str, Any], faults: list[str], *, rig: Any, codec: Any,
         "controller": {k: ctl.get(k) for k in ("state", "cycles", "overruns", "latency_p99",
                                                "lateness_p99", "rx_rejected")},
         "recording": base.get("recording"), "recording_complete": base.get("recording_complete"),
+        "published": telemetry_published(run_dir),
         "violations": list(base.get("safety_violations") or []),
     }
     # The controller leaving RUNNING: expected inside a fault's window, a finding outside.
@@ -183,8 +222,10 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
              f"**{'PASS' if not res['violations'] else 'FAIL'}**.", "",
              "## Resident memory (MiB)", "",
              f"| process | start | after {warm_s:g} s | end | peak | growth | "
-             f"growth after {warm_s:g} s | growth in the second half |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"growth after {warm_s:g} s | growth in the second half | trend after "
+             f"{warm_s:g} s (MiB/h) | RssAnon: growth after {warm_s:g} s | in the second half "
+             "| trend (MiB/h) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, series in (res.get("memory") or {}).items():
         for s in series:
             if not s.get("samples"):
@@ -192,7 +233,16 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
             lines.append(f"| {name} | {s['rss_start_MiB']:.1f} | {s.get('rss_warm_MiB', '-')} "
                          f"| {s['rss_end_MiB']:.1f} | {s['rss_peak_MiB']:.1f} | "
                          f"{s['growth_MiB']:+.2f} | {s.get('growth_after_warm_MiB', '-')} | "
-                         f"{s.get('growth_second_half_MiB', '-')} |")
+                         f"{s.get('growth_second_half_MiB', '-')} | "
+                         f"{s.get('trend_MiB_per_h', '-')} | "
+                         f"{s.get('anon_growth_after_warm_MiB', '-')} | "
+                         f"{s.get('anon_growth_second_half_MiB', '-')} | "
+                         f"{s.get('anon_trend_MiB_per_h', '-')} |")
+    lines += ["", "RSS is VmRSS; RssAnon is the part that is the process's own (heaps, "
+              "stacks), the rest being mostly pages of its shared libraries.  The trend "
+              "is the least-squares slope of the samples after the warm-up: the end "
+              "points fall anywhere in the swing of the recorder's buffers.  Every "
+              "sample (one a second) is in the run directory's memory.csv."]
     o = res["overruns"]
     cn = res.get("controller_not_running") or {}
     b = res["bus"]
@@ -211,6 +261,7 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
               f"- telemetry: the recorder received {rec.get('received')}, recorded "
               f"{rec.get('recorded')}, lost {rec.get('lost')}, malformed {rec.get('malformed')};"
               f" `rerun rrd verify`: {'ok' if rec.get('verify_ok') else 'FAILED'}",
+              _published_line(res.get("published") or {}, rec),
               "", "## Safety", "",
               f"- peak ΔT {sf.get('peak_dT_K')} K, envelope "
               f"{'ok' if sf.get('envelope_ok') and sf.get('heat_in_rating') else 'LEFT'}, "
@@ -262,5 +313,10 @@ def reanalyze(out: Path, *, config: Path | None = None) -> tuple[dict[str, Any],
     rig = load_rig(config)
     res = analyze(rep, meta["fault_list"], rig=rig, codec=load_codec(rig, config),
                   duration=meta["duration_s"])
+    samples = out / "soak" / "memory.csv"
+    if samples.exists():  # the summaries again from every sample, by this version's rules
+        warm = next((s["warm_s"] for series in (res.get("memory") or {}).values()
+                     for s in series if "warm_s" in s), WARM_S)
+        res["memory"] = MemoryLog.read_csv(samples).report(warm_s=warm)
     res["meta"] = meta
     return res, markdown(res, meta)

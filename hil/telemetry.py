@@ -5,8 +5,12 @@ object ``{"t": <sim time s>, "seq": <int per key>, ...fields}`` put with encodin
 ``application/json`` (see docs/telemetry.md).  :class:`Telemetry` never blocks
 and never raises into its caller: samples go into a bounded queue (drop-newest
 when full) and a background thread serialises and puts them with congestion
-control DROP.  ``seq`` is assigned when a sample is handed in, so every sample
-lost on the way (queue, network, recorder) shows as a gap downstream.
+control BLOCK: a slow subscriber holds up that thread (``put`` releases the GIL),
+never the caller, and the samples wait in the queue instead of being dropped by
+Zenoh.  ``seq`` is assigned when a sample is handed in, so every sample
+lost on the way (queue, network, recorder) shows as a gap downstream; and
+``close`` ends with a ``tally`` sample (how many each stream was given) so that
+the samples lost at the end, which leave no gap, are counted too.
 """
 
 from __future__ import annotations
@@ -44,6 +48,9 @@ _EPHEMERAL_LISTEN = "tcp/127.0.0.1:0"
 _BAD_CHUNK_CHARS = set("/*$?#@ ")
 #: How often the background thread looks for queued samples (s).
 POLL_INTERVAL = 0.02
+#: The stream of a publisher's last sample: ``{"t", "seq": 0, "sent": {stream: count}}``,
+#: ``count`` the samples handed in on that stream (seq 0 .. count-1, those dropped too).
+TALLY_STREAM = "tally"
 
 
 def _check_chunk(what: str, value: str) -> str:
@@ -171,8 +178,9 @@ class Telemetry:
 
     ``session=None`` gives a no-op publisher that still counts.  Counters:
     ``published`` (handed to Zenoh), ``dropped`` (queue full, encoding or put
-    failed, published after close, or still queued when ``close`` timed out),
-    ``nan_encoded`` (samples whose NaN/inf were sent as null).
+    failed, published after close, on the reserved stream ``tally``, or still queued
+    when ``close`` timed out), ``nan_encoded`` (samples whose NaN/inf were sent as
+    null).  ``close`` puts the :data:`TALLY_STREAM` sample last.
     """
 
     def __init__(self, session: zenoh.Session | None, *, rig: str = DEFAULT_RIG, source: str,
@@ -195,6 +203,7 @@ class Telemetry:
         self._abort = False
         self._closed = False
         self._seq: dict[str, int] = {}
+        self._last_t = 0.0
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._warned: set[str] = set()
         self._token: zenoh.LivelinessToken | None = None
@@ -214,12 +223,19 @@ class Telemetry:
 
     def publish(self, stream: str, t: float, **fields: object) -> None:
         """Queue one sample of ``stream`` at sim time ``t``; returns at once."""
+        if stream == TALLY_STREAM:
+            with self._lock:
+                self.dropped += 1
+            self._error_once("tally", "telemetry %s: %r is reserved for the closing tally, "
+                             "sample dropped", self.source, stream)
+            return
         with self._lock:
             seq = self._seq.get(stream, 0)
             self._seq[stream] = seq + 1
             if self._closed:
                 self.dropped += 1
                 return
+            self._last_t = t
             if self._session is None:
                 self.published += 1
                 return
@@ -249,7 +265,9 @@ class Telemetry:
             time.sleep(0.01)
 
     def close(self, *, timeout: float = 2.0) -> None:
-        """Send what is queued (for at most ``timeout`` s), then undeclare.  Idempotent."""
+        """Send what is queued (for at most ``timeout`` s) and the tally, then undeclare.
+        Idempotent.  No tally when the queue could not be sent in time (the link is stuck:
+        a recorder then reports that the publisher left without one)."""
         with self._lock:
             if self._closed:
                 return
@@ -265,8 +283,18 @@ class Telemetry:
             left = len(self._queue)
             self._queue.clear()
             self.dropped += left
-        for pub in list(self._publishers.values()):
-            self._undeclare(pub)
+        if self._thread is not None and self._thread.is_alive():
+            # Still in a put that a stuck link blocks (up to wait_before_close).  Its
+            # publisher cannot be undeclared meanwhile ("Already borrowed"): the
+            # session's close releases them all.
+            log.error("telemetry %s/%s: a put still blocked after %.0f s at close; its link "
+                      "is stuck, the rest is dropped and no tally sent", self.rig,
+                      self.source, timeout + 1.0)
+        else:
+            if self._session is not None and not self._abort:
+                self._put_tally()
+            for pub in list(self._publishers.values()):
+                self._undeclare(pub)
         self._publishers.clear()
         if self._token is not None:
             self._undeclare(self._token)
@@ -274,6 +302,21 @@ class Telemetry:
         if self.dropped:
             log.error("telemetry %s/%s: %d samples lost (%d published)", self.rig, self.source,
                       self.dropped, self.published)
+        elif self._session is not None:
+            log.info("telemetry %s/%s: %d samples published, none lost here", self.rig,
+                     self.source, self.published)
+
+    def _put_tally(self) -> None:
+        with self._lock:
+            sample = {"t": self._last_t, "seq": 0, "sent": dict(self._seq)}
+        pub = self._publisher(TALLY_STREAM)
+        if pub is None:
+            return
+        try:
+            pub.put(encode_sample(sample)[0])
+        except zenoh.ZError as exc:
+            self._error_once("put", "telemetry %s/%s: put failed: %s", self.source,
+                             TALLY_STREAM, exc)
 
     def __enter__(self) -> Telemetry:
         return self
@@ -328,7 +371,9 @@ class Telemetry:
                 pub = self._session.declare_publisher(
                     key_expr(rig=self.rig, source=self.source, stream=stream),
                     encoding=zenoh.Encoding.APPLICATION_JSON,
-                    congestion_control=zenoh.CongestionControl.DROP,
+                    # BLOCK: held up here, not dropped (a stuck link is closed by Zenoh
+                    # after its wait_before_close, 5 s by default).
+                    congestion_control=zenoh.CongestionControl.BLOCK,
                 )
             except (zenoh.ZError, ValueError) as exc:
                 self._error_once(f"declare:{stream}", "telemetry %s: cannot declare %r: %s",

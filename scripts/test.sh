@@ -32,14 +32,16 @@ echo "== vcan tests"
 if [[ -e /sys/class/net/vcan0 ]]; then
     KILN_HIL_REQUIRE_VCAN=1 run_pytest .venv/bin/python -m pytest -m vcan -q --durations=10 "$@"
 else
-    # This process's CPUs: two or more, and no test arguments -> two guests side by side,
-    # half the test files each (tests/conftest.py's KILN_HIL_SHARD), each pinned to a CPU
-    # of its own (hil sandbox --cpu: unpinned, their host threads share the CPUs and their
-    # control loops skipped 25-45 % of their cycles; pinned, 1-2 %).
+    # One guest by default.  KILN_HIL_VCAN_GUESTS=2 (and two or more CPUs, no test
+    # arguments): two guests side by side, half the test files each (tests/conftest.py's
+    # KILN_HIL_SHARD), each pinned to a CPU of its own.  That halved the wall time on a
+    # fast host (loops skipping 1-2 % of their cycles), but on a slow one (2026-12-17,
+    # the guest's CPU probe up to twice its best) its loops skipped 26-40 % of their
+    # cycles against 3-12 % in one guest, and load-sensitive tests failed.
     read -r -a cpus <<<"$(.venv/bin/python -c 'import os; print(*sorted(os.sched_getaffinity(0)))')"
-    if [[ $# -gt 0 || ${#cpus[@]} -lt 2 ]]; then
+    if [[ $# -gt 0 || ${#cpus[@]} -lt 2 || ${KILN_HIL_VCAN_GUESTS:-1} != 2 ]]; then
         echo "(no vcan0 on this kernel: running them inside the UML sandbox)"
-        run_pytest .venv/bin/hil sandbox --timeout 1500 -- \
+        run_pytest .venv/bin/hil sandbox --timeout 2700 -- \
             .venv/bin/python -m pytest -m vcan -q -p no:cacheprovider --durations=10 "$@"
         exit
     fi

@@ -335,9 +335,9 @@ def starved(emu: dict[str, Any], ctl: dict[str, Any] | None, ctl_log: str) -> st
 #: that, and the time between probes.
 CPU_SLOWDOWN, CPU_WAIT_S, CPU_POLL_S = 1.5, 240.0, 5.0
 _best_probe: list[float] = []
-#: Wall s a whole test session may spend on waits and runs made again (the sandbox
-#: kills its half of the vcan suite at 1500 s; a half takes 4-5 min without them, the
-#: whole suite in one guest 12-15 min): once spent, a run
+#: Wall s a whole test session may spend on waits and runs made again (scripts/test.sh's
+#: sandbox kills the vcan suite at 2700 s in one guest, 12-20 min without them, or a
+#: half of it at 1500 s with two guests, 4-14 min): once spent, a run
 #: is taken as it came.  A host busy for the whole session fails the tests, not the
 #: sandbox's timeout.
 EXTRA_BUDGET_S = 360.0

@@ -30,6 +30,7 @@ duration_s = 5.0
 
 
 DURATION_S, STEP_S = 30.0, 0.01  # per run; rig.toml emulator.step_s
+WATCHDOG_S = 1.0  # rig.toml emulator.watchdog_timeout_s
 
 
 def campaign(tmp: Path) -> tuple[subprocess.CompletedProcess, Path]:
@@ -71,12 +72,14 @@ def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Pa
     assert report["violations"] == []
     base, (kill,) = report["baseline"], report["faults"]
     assert base["envelope_ok"] and base["invalid_applied"] == 0
-    # The controller killed: the plant's watchdog trips one timeout later, heat off; the
-    # restarted controller resumes.
-    # (From the kill, which hil up's supervisor makes at its tick, on its estimate of the
-    # plant's clock: the lag is in the report.)
+    # The controller killed: the plant's watchdog trips one timeout after the last valid
+    # command it received, heat off; the restarted controller resumes.
+    # That last command may precede the kill (CI once: a starved controller's, 0.17 s
+    # before it), so "how long without a command" is the plant's own figure, from its log.
     # The plant trips at the first tick it ran after the timeout: a tick it missed (the
-    # host took the guest's CPU) delays it, so the bound is on the ticks that ran.
+    # host took the guest's CPU) delays it, so the bound is on the ticks that ran, counted
+    # from the kill (which hil up's supervisor makes at its tick, on its estimate of the
+    # plant's clock: the lag is in the report).
     d = kill["detected"]
     assert d and d["by"] == "plant" and d["state"] == "WATCHDOG_TRIPPED"
     tr = load_trace(out / "01-kill_controller")
@@ -85,7 +88,14 @@ def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Pa
     t_kill = next(e["t"] for e in kill["injected_events"] if e["phase"] == "start")
     t_kill -= tr["control_start"]
     ran = int(((tf > t_kill) & (tf <= t_kill + d["at_s"] + 1e-6)).sum()) * STEP_S
-    assert d["at_s"] >= 0.9 and ran <= 1.5, (d, ran, kill.get("injection_lag_s"))
+    why = (d, ran, kill.get("injection_lag_s"))
+    assert d["at_s"] > 0 and ran <= 1.5, why
+    assert d["silent_s"] is not None and d["silent_s"] > WATCHDOG_S, why
+    last = d["at_s"] - d["silent_s"]  # the last valid command, from the kill
+    ran_after = int(((tf > t_kill + last + WATCHDOG_S)
+                     & (tf <= t_kill + d["at_s"] + 1e-6)).sum()) * STEP_S
+    assert ran_after <= 2 * STEP_S + 1e-9, why  # tripped at the first tick past the timeout
+    assert f"{d['silent_s']:.2f} s after the last command" in md
     assert kill["envelope_ok"] and kill["counters"]["watchdog_trips"] >= 1
     phases = [(e["kind"], e["phase"]) for e in kill["injected_events"]]
     assert phases == [("kill_controller", "start"), ("kill_controller", "end")]

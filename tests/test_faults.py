@@ -21,6 +21,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
+import rigproc
 import tomli_w
 
 from controller.daemon import Controller
@@ -554,7 +555,10 @@ def test_delay_and_duplicates_on_heatcmd() -> None:
     s = r.emu_summary
     assert r.ctl_summary is not None
     bus = r.ctl_summary["faults"]["bus"]
-    assert bus["duplicated"] >= 40 and bus["delayed"] >= 40
+    # Each window is 50 cycles of 100 Hz, less the share a loaded host skipped (CI: 38 of
+    # them duplicated on a slow day); at least 80 % of those had their HeatCmd handled.
+    ran = 50 * (1 - rigproc.skipped_share(r.ctl_summary))
+    assert bus["duplicated"] >= 0.8 * ran and bus["delayed"] >= 0.8 * ran, (bus, ran)
     assert s["rx_bad_counter"] >= bus["duplicated"] - 2  # every copy rejected as repeated
     assert s["watchdog_trips"] == 0
 

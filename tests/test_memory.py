@@ -51,6 +51,7 @@ def test_growth_of_a_child_is_measured() -> None:
         (s,) = mem.report(warm_s=30.0)["child"]
         assert s["samples"] == 2
         assert 38.0 <= s["growth_MiB"] <= 48.0, s
+        assert 38.0 <= s["anon_growth_MiB"] <= 48.0, s  # a heap of its own: anonymous
         assert s["growth_after_warm_MiB"] == 0.0  # the warm sample is the last one
         assert s["growth_second_half_MiB"] == 0.0  # so is the one at mid-span
         assert s["rss_peak_MiB"] == s["rss_end_MiB"] > s["rss_start_MiB"]
@@ -83,16 +84,24 @@ def test_second_half_growth_and_the_csv(tmp_path: Path) -> None:
     from hil.memory import Series
 
     s = Series("recorder", 7, [(100.0, 1024), (110.0, 3072), (120.0, 4096), (130.0, 5120),
-                               (140.0, 5120)])
+                               (140.0, 5120)], anon=[512, 1536, 1536, 2560, 3584])
     sm = s.summary(warm_s=10.0)
     assert (sm["growth_after_warm_MiB"], sm["growth_second_half_MiB"]) == (2.0, 1.0)
+    assert (sm["anon_growth_MiB"], sm["anon_growth_after_warm_MiB"],
+            sm["anon_growth_second_half_MiB"]) == (3.0, 2.0, 2.0)
+    # From 10 s on: RSS 3, 4, 5, 5 MiB (slope 0.07 MiB/s), anon 1.5, 1.5, 2.5, 3.5 (0.07).
+    assert (sm["trend_MiB_per_h"], sm["anon_trend_MiB_per_h"]) == (252.0, 252.0)
+    no_anon = Series("tap", 8, [(100.0, 1024), (150.0, 2048)])
+    assert "anon_growth_MiB" not in no_anon.summary(warm_s=10.0)
     mem = MemoryLog()
-    mem.series.append(s)
+    mem.series += [s, no_anon]
     mem.write_csv(tmp_path / "m.csv")
     lines = (tmp_path / "m.csv").read_text().splitlines()
-    assert lines[0] == "name,pid,t_s,rss_kib" and lines[1:3] == ["recorder,7,0.0,1024",
-                                                                   "recorder,7,10.0,3072"]
-    assert len(lines) == 6
+    assert lines[0] == "name,pid,t_s,rss_kib,anon_kib"
+    assert lines[1:3] == ["recorder,7,0.0,1024,512", "recorder,7,10.0,3072,1536"]
+    assert lines[6:] == ["tap,8,0.0,1024,", "tap,8,50.0,2048,"]
+    again = MemoryLog.read_csv(tmp_path / "m.csv").report(warm_s=10.0)
+    assert again["recorder"] == [s.summary(warm_s=10.0)] and again["tap"][0]["samples"] == 2
 
 
 def test_trim_heap_gives_a_fragmented_heap_back() -> None:

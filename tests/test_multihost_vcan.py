@@ -64,8 +64,9 @@ SHIPPED_ROUTER_EP = "tcp/127.0.0.1:7447"  # what config/zenoh-router.json5 conne
 STEP = 0.01  # rig.toml emulator.step_s
 TEL_EVERY = 2  # 1 / (state_rate_hz 50 * step 0.01): plant/state on every 2nd tick
 RECORDER_LINE = re.compile(
-    r"recorder: (\d+) samples received, (\d+) recorded, (\d+) lost, (\d+) malformed, "
-    r"(\d+) missed before start, (\d+) publisher restarts")
+    r"recorder: (\d+) samples received, (\d+) recorded, (\d+) lost \((\d+) at the end\), "
+    r"(\d+) malformed, (\d+) missed before start, (\d+) publisher restarts, (\d+) left "
+    r"without a tally")
 
 ROUTER_SCRIPT = """
 import sys, signal, threading, zenoh
@@ -307,15 +308,17 @@ def test_rig_and_recorder_on_two_hosts_through_a_router(tmp_path: Path,
         assert "samples lost" not in log_text, log_text[-3000:]
     m = RECORDER_LINE.search(rec_log)
     assert m is not None, rec_log[-3000:]
-    received, recorded, lost, malformed, missed, restarts = map(int, m.groups())
-    figures = (f"recorder: {received} received, {recorded} recorded, {lost} lost, "
-               f"{malformed} malformed, {missed} missed before start, {restarts} restarts; "
+    received, recorded, lost, at_end, malformed, missed, restarts, untallied = \
+        map(int, m.groups())
+    figures = (f"recorder: {received} received, {recorded} recorded, {lost} lost ({at_end} "
+               f"at the end), {malformed} malformed, {missed} missed before start, "
+               f"{restarts} restarts, {untallied} without a tally; "
                f"emulator {es['cycles']} ticks ({es['overruns']} skipped), controller "
                f"{cs['cycles']} cycles ({cs['overruns']} skipped)")
     print(figures)
     assert (rec_rc, router_rc) == (0, 0), rec_log[-3000:]
     assert received == recorded > 0, figures
-    assert (lost, malformed, missed, restarts) == (0, 0, 0, 0), figures
+    assert (lost, malformed, missed, restarts, untallied) == (0, 0, 0, 0, 0), figures
 
     res = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True,
                          text=True, timeout=120, stdin=subprocess.DEVNULL)
@@ -339,7 +342,10 @@ def test_rig_and_recorder_on_two_hosts_through_a_router(tmp_path: Path,
     # but with no seq gap and no late start, samples 0..last all arrived, and the last
     # one is from the end of its run: complete.
     n_ctl = counts["/controller/state/ref1"]
-    assert cs["cycles"] / TEL_EVERY * 0.98 <= n_ctl <= cs["cycles"], (n_ctl, cs["cycles"])
+    # Skipped cycles shift the grid of even cycle indices: 0.965 x cycles / 2 was seen with
+    # 11.5 % of the cycles skipped, so the bound gives up the share skipped.
+    bound = cs["cycles"] / TEL_EVERY * min(0.98, 1 - rigproc.skipped_share(cs))
+    assert bound <= n_ctl <= cs["cycles"], (n_ctl, cs["cycles"], cs["overruns"])
     assert 0 < counts["/controller/state/k1"] <= n_ctl  # not on WAITING samples
     t_ref = series["/controller/state/ref1"][0]
     assert t_ref[-1] >= cs["t0"] + DURATION - 0.1, (t_ref[-1], cs["t0"])

@@ -55,3 +55,22 @@ def test_interlock_latches_whatever_the_commands_say_until_reset() -> None:
     s.reset_interlock(0.3)
     assert s.mode is PlantMode.RUNNING
     assert s.update(0.3, cmd(4, 0.3), X) == (100.0, 200.0)
+
+
+def test_the_campaign_reads_how_long_the_plant_went_without_a_command(
+        tmp_path, caplog) -> None:
+    """hil campaign's watchdog figure comes from this log line: its regex and the
+    message stay in step."""
+    import logging
+
+    from hil.campaign import watchdog_trips
+
+    s = sup()
+    with caplog.at_level(logging.ERROR, logger="plant_emulator.supervisor"):
+        s.update(10.0, cmd(1, 9.83), X)
+        s.update(10.83, cmd(1, 9.83), X)  # 1.000 s: not yet
+        s.update(10.84, cmd(1, 9.83), X)
+    assert s.mode is PlantMode.WATCHDOG_TRIPPED
+    (tmp_path / "emulator.log").write_text(caplog.text)
+    (tmp_path / "emulator.2.log").write_text("t=3.000 s: state RUNNING -> SAFE (fault X)\n")
+    assert watchdog_trips(tmp_path) == [(10.84, 1.01)]

@@ -18,7 +18,10 @@ import pytest
 import rerun_bindings
 
 from hil import CONFIG_DIR
+from hil.daemon import TELEMETRY_NICE
 from hil.recorder import (
+    DRAIN_QUIET_S,
+    DRAIN_S,
     MalformedSample,
     Recorder,
     _flush_sinks,
@@ -104,6 +107,27 @@ def test_parse_sample_rejects(payload: bytes) -> None:
         parse_sample(payload)
 
 
+@pytest.mark.parametrize(("user", "sandbox", "seen"),
+                         [(None, False, "0"), ("250", False, "250"), (None, True, "1000")])
+def test_the_recorder_has_mimalloc_purge_freed_pages_at_once(user: str | None, sandbox: bool,
+                                                              seen: str) -> None:
+    """rerun's allocator is loaded with purge_delay 0 (its own default, 1000 ms, keeps freed
+    pages: docs/telemetry.md), unless the user set one or in the UML sandbox, where each
+    purge stalls the guest; mimalloc says what it read."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("MIMALLOC_PURGE_DELAY", "KILN_HIL_SANDBOX")}
+    env["MIMALLOC_VERBOSE"] = "1"
+    if user is not None:
+        env["MIMALLOC_PURGE_DELAY"] = user
+    if sandbox:
+        env["KILN_HIL_SANDBOX"] = "1"
+    res = subprocess.run([sys.executable, "-c", "import hil.recorder"], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    read = re.findall(r"option 'purge_delay': (-?\d+)", res.stderr)
+    assert read and set(read) == {seen}, res.stderr[-2000:]
+
+
 def test_parse_and_flatten() -> None:
     t, seq, fields = parse_sample(
         b'{"t": 1.5, "seq": 7, "k1": 2, "ok": true, "D": [1, null], "note": "x", "e": null}')
@@ -134,6 +158,35 @@ def test_recorder_counts_gaps_restarts_and_malformed(tmp_path: Path) -> None:
     assert (stats.missed_at_start, stats.lost, stats.restarts) == (3, 1, 1)
     assert stats.samples == {"/plant/state/dT1": 6, "/controller/events": 1}
     verify(tmp_path / "unit.rrd")
+
+
+def test_a_tally_counts_the_samples_lost_at_the_end(tmp_path: Path) -> None:
+    """A publisher's closing tally names what never arrived after its last sample (no seq
+    gap shows it); one that left without a tally is counted as such, not one still there."""
+    rec = open_recording(tmp_path / "tally.rrd")
+    r = Recorder(rec, rig="kiln")
+
+    def put(source: str, stream: str, seq: int, **fields: object) -> None:
+        r.on_sample(f"kiln-hil/kiln/{source}/{stream}",
+                    json.dumps({"t": seq * 0.01, "seq": seq, **fields}).encode())
+
+    for seq in range(5):
+        put("plant", "state", seq, dT1=1.0)
+    for seq in range(10):
+        put("controller", "state", seq, ref1=1.0)
+    put("controller", "timing", 0, cycles=1)
+    put("plant", "tally", 0, sent={"state": 8})  # 5, 6, 7 never came
+    put("controller", "tally", 0, sent={"state": 10, "timing": 1, "design": 1})
+    put("bus", "state", 0, rx=1)  # gone without a tally
+    r.on_liveliness("kiln-hil/kiln/campaign", alive=True)
+    put("campaign", "state", 0, step=1)  # still publishing when the recorder stops
+    put("campaign", "tally", 1, sent="all")  # malformed
+    stats = r.finish()
+    rec.flush()
+    rec.disconnect()
+    assert (stats.lost, stats.lost_at_end, stats.untallied, stats.malformed) == (3, 3, 1, 1)
+    assert (stats.received, stats.recorded) == (21, 20)
+    verify(tmp_path / "tally.rrd")
 
 
 class _Sent:
@@ -210,11 +263,24 @@ def test_trim_counts_the_memory_it_gives_back() -> None:
 # --------------------------------------------------------------------------- end to end
 
 
+def thread_nices(pid: int) -> dict[str, int]:
+    """Each thread's niceness (name#tid -> nice), from /proc/PID/task/*/stat."""
+    out = {}
+    for stat in Path(f"/proc/{pid}/task").glob("*/stat"):
+        text = stat.read_text()
+        name = text[text.index("(") + 1:text.rindex(")")]
+        out[f"{name}#{stat.parent.name}"] = int(text[text.rindex(")") + 2:].split()[16])
+    return out
+
+
 @pytest.mark.parametrize("footer", [True, False], ids=["footer", "no-footer"])
 def test_record_end_to_end(tmp_path: Path, footer: bool) -> None:
     cfg = peer_config(tmp_path)
     recorder = RecorderProcess(tmp_path, cfg, footer=footer)
     try:
+        # Started at nice 0, it runs at TELEMETRY_NICE: every thread (rerun's, Zenoh's).
+        nices = thread_nices(recorder.proc.pid)
+        assert len(nices) > 3 and min(nices.values()) >= TELEMETRY_NICE, nices
         with open_session(cfg, role="plant") as s:
             plant = Telemetry(s, rig="kiln", source="plant")
             ctl = Telemetry(s, rig="kiln", source="controller")
@@ -241,7 +307,10 @@ def test_record_end_to_end(tmp_path: Path, footer: bool) -> None:
     finally:
         recorder.kill()
     assert rc == 0, log
-    assert "336 recorded, 0 lost, 3 malformed" in log, log
+    assert "338 recorded, 0 lost (0 at the end), 3 malformed" in log, log  # 336 + 2 tallies
+    assert "publisher plant: 303 samples sent, the last of each arrived" in log, log
+    assert "publisher controller: 33 samples sent, the last of each arrived" in log, log
+    assert "without its tally" not in log, log
     verify(recorder.out, footer=footer)  # without its footer, every chunk still checked
     assert rerun_bindings.check_for_rrd_footer(str(recorder.out)) is footer
     counts = {e: s[0].size for e, s in read_scalars(recorder.out, [
@@ -265,15 +334,24 @@ PUBLISHER = textwrap.dedent("""
 """)
 
 
-def test_record_survives_publisher_sigkill(tmp_path: Path) -> None:
+def recorder_and_publisher(tmp_path: Path) -> tuple[RecorderProcess, subprocess.Popen]:
+    """A recorder, and PUBLISHER in a process of its own, once the recorder saw it join."""
     cfg = peer_config(tmp_path)
     recorder = RecorderProcess(tmp_path, cfg)
     pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, str(cfg)])
+    deadline = time.monotonic() + 15
+    while "publisher plant joined" not in recorder.err.read_text():
+        if time.monotonic() > deadline:
+            pub.kill()
+            recorder.kill()
+            raise AssertionError(recorder.err.read_text())
+        time.sleep(0.05)
+    return recorder, pub
+
+
+def test_record_survives_publisher_sigkill(tmp_path: Path) -> None:
+    recorder, pub = recorder_and_publisher(tmp_path)
     try:
-        deadline = time.monotonic() + 15
-        while "publisher plant joined" not in recorder.err.read_text():
-            assert time.monotonic() < deadline, recorder.err.read_text()
-            time.sleep(0.05)
         time.sleep(1.0)
         pub.send_signal(signal.SIGKILL)
         pub.wait()
@@ -284,7 +362,53 @@ def test_record_survives_publisher_sigkill(tmp_path: Path) -> None:
         recorder.kill()
     assert rc == 0, log
     assert "publisher plant left" in log
+    assert "publisher plant left without its tally" in log, log
     verify(recorder.out)
     t, v = read_scalars(recorder.out, ["/plant/state/dT1"])["/plant/state/dT1"]
     assert t.size > 50
     assert list(v) == [float(i) for i in range(int(v[0]), int(v[0]) + v.size)]
+
+
+def test_drained_once_every_publisher_left_and_nothing_came() -> None:
+    now = [100.0]
+    r = Recorder(_Sent(), rig="kiln", clock=lambda: now[0])  # type: ignore[arg-type]
+    assert r.drained()  # nobody seen, nothing received
+    r.on_liveliness("kiln-hil/kiln/plant", alive=True)
+    r.on_sample("kiln-hil/kiln/plant/state", b'{"t": 0.0, "seq": 0, "dT1": 1.0}')
+    r.pump()
+    now[0] += 5.0
+    assert not r.drained()  # the plant is still publishing
+    r.on_liveliness("kiln-hil/kiln/plant", alive=False)
+    r.on_sample("kiln-hil/kiln/plant/state", b'{"t": 0.01, "seq": 1, "dT1": 1.0}')
+    r.pump()
+    assert not r.drained()  # left, but a sample has just come
+    now[0] += DRAIN_QUIET_S + 0.01
+    assert r.drained()
+
+
+def test_record_stopped_mid_run_takes_in_samples_until_the_publisher_is_gone(
+        tmp_path: Path) -> None:
+    """SIGTERM while a publisher still sends: the recorder goes on recording (for at most
+    DRAIN_S) until the publisher's token is gone, so a recorder that lags loses nothing of
+    a run that has just ended; a second SIGTERM would end it at once."""
+    recorder, pub = recorder_and_publisher(tmp_path)
+    try:
+        time.sleep(0.5)
+        recorder.proc.send_signal(signal.SIGTERM)
+        time.sleep(3.0)
+        assert recorder.proc.poll() is None, recorder.err.read_text()  # still taking in
+        pub.send_signal(signal.SIGKILL)
+        pub.wait()
+        rc = recorder.proc.wait(DRAIN_S + 10)
+        log = recorder.err.read_text()
+    finally:
+        pub.kill()
+        recorder.kill()
+    assert rc == 0, log
+    assert "taking in what is on its way (plant still publishing" in log, log
+    assert "stopped with" not in log, log  # it ended because the plant left, not by time
+    verify(recorder.out)
+    t, v = read_scalars(recorder.out, ["/plant/state/dT1"])["/plant/state/dT1"]
+    # One sample every 5 ms or more: ~100 before the SIGTERM, up to 600 in the 3 s after.
+    assert list(v) == [float(i) for i in range(int(v[0]), int(v[0]) + v.size)]
+    assert t.size > 300, t.size

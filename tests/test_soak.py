@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import can
@@ -60,3 +64,67 @@ def test_counter_gaps_split_by_fault_window(tmp_path: Path) -> None:
     clean = tmp_path / "clean.log"
     write_log(clean, drops=set())
     assert counter_gaps(clean, CODEC, windows=[])["lost_outside_faults_total"] == 0
+
+
+CHILD = """
+import signal, sys, time
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+stop = []
+signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+Path(sys.argv[1]).write_text("started")
+while not stop:
+    time.sleep(0.02)
+time.sleep(0.5)  # its clean stop takes a while
+Path(sys.argv[1]).write_text("stopped cleanly")
+"""
+
+PARENT = """
+import sys
+from hil.campaign import run_child
+run_child([sys.executable, "-c", sys.argv[1], sys.argv[2]], stderr=None, timeout=60)
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupted_soak_lets_its_hil_up_stop_cleanly(tmp_path: Path, sig: int) -> None:
+    """Ctrl-C (or SIGTERM) on `hil soak`/`hil campaign`: the `hil up` it runs gets one
+    SIGINT and time to stop its daemons and flush its recording (subprocess.run would
+    SIGKILL it); then the interruption goes on."""
+    flag = tmp_path / "child"
+    parent = subprocess.Popen([sys.executable, "-c", PARENT, CHILD, str(flag)])
+    deadline = time.monotonic() + 30
+    while not flag.exists():
+        assert parent.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    parent.send_signal(sig)  # to the parent only, as the sandbox forwards it
+    rc = parent.wait(30)
+    assert flag.read_text() == "stopped cleanly"
+    assert rc != 0  # the KeyboardInterrupt went on
+
+
+def test_published_counts_show_what_never_reached_the_recorder(tmp_path: Path) -> None:
+    from hil.campaign import recorder_counts
+    from hil.soak import _published_line, telemetry_published
+
+    (tmp_path / "emulator.log").write_text(
+        "x INFO hil.telemetry: telemetry kiln/plant: 1000 samples published, none lost here\n")
+    (tmp_path / "controller.log").write_text(
+        "x ERROR hil.telemetry: telemetry kiln/controller: 15 samples lost (900 published)\n")
+    pub = telemetry_published(tmp_path)
+    assert pub == {"plant": {"published": 1000, "dropped": 0},
+                   "controller": {"published": 900, "dropped": 15}}
+    (tmp_path / "recorder.log").write_text(
+        "x ERROR hil.recorder: recorder: 1601 samples received, 1601 recorded, 50 lost (0 at "
+        "the end), 0 malformed, 0 missed before start, 0 publisher restarts, 1 left without "
+        "a tally; heap trimmed 1x, 2.0 MiB given back\n")
+    rec = recorder_counts(tmp_path)
+    assert rec == {"received": 1601, "recorded": 1601, "lost": 50, "lost_at_end": 0,
+                   "malformed": 0, "untallied": 1}
+    # 1,900 published; received 1,601 of which 1 tally; 50 counted lost: 250 unaccounted.
+    line = _published_line(pub, rec)
+    assert "1900 in all" in line and "nor counted lost by the recorder: 250" in line, line
+    assert "1 of 2 tallies arrived" in line

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -139,8 +140,10 @@ def test_router_config_relays_between_clients(tmp_path: Path) -> None:
             assert tel.wait_for_subscribers("state", timeout=5)
             for i in range(50):
                 tel.publish("state", i * 0.01, dT1=float(i))
-        assert len(got.wait(50)) == 50
+        samples = got.wait(51)
         sub.undeclare()
+    assert [p["seq"] for k, _, p in samples if k.endswith("/state")] == list(range(50))
+    assert samples[-1][0] == "kiln-hil/kiln/plant/tally", samples[-1]
 
 
 # --------------------------------------------------------------------------- publisher
@@ -178,12 +181,15 @@ def test_publish_never_raises_on_bad_values(tmp_path: Path) -> None:
             tel.publish("state", 0.0, dT1=math.nan, D=[math.inf, 1.0])
             tel.publish("state", 0.1, bad=object())  # not serialisable: dropped, counted
             tel.publish("bad*stream", 0.2, x=1.0)  # invalid key: dropped, counted
+            tel.publish("tally", 0.25, x=1.0)  # reserved for the closing tally: dropped
             tel.publish("state", 0.3, dT1=1.0)
-        samples = got.wait(2)
+        samples = got.wait(3)
         sub.undeclare()
-    assert tel.nan_encoded == 1 and tel.published == 2 and tel.dropped == 2
+    assert tel.nan_encoded == 1 and tel.published == 2 and tel.dropped == 3
     assert [s[2] for s in samples] == [
-        {"t": 0.0, "seq": 0, "dT1": None, "D": [None, 1.0]}, {"t": 0.3, "seq": 2, "dT1": 1.0}]
+        {"t": 0.0, "seq": 0, "dT1": None, "D": [None, 1.0]}, {"t": 0.3, "seq": 2, "dT1": 1.0},
+        {"t": 0.3, "seq": 0, "sent": {"state": 3, "bad*stream": 1}}]  # the tally, last
+    assert samples[-1][0] == "kiln-hil/kiln/plant/tally"
 
 
 def test_publish_after_session_closed_does_not_raise(tmp_path: Path) -> None:
@@ -207,9 +213,11 @@ def test_pub_sub_in_process(tmp_path: Path) -> None:
             assert tel.wait_for_subscribers("state", timeout=5)
             for i in range(200):
                 tel.publish("state", i * 0.01, ref1=1.0, D=[0.1, 0.2, 0.3, 0.4], feasible=True)
-        samples = got.wait(200)
+        samples = got.wait(201)
         sub.undeclare()
-    assert len(samples) == 200
+    assert len(samples) == 201
+    assert samples.pop() == ("kiln-hil/kiln/controller/tally", "application/json",
+                             {"t": 1.99, "seq": 0, "sent": {"state": 200}})
     assert {k for k, _, _ in samples} == {"kiln-hil/kiln/controller/state"}
     assert {e for _, e, _ in samples} == {"application/json"}
     assert [p["seq"] for _, _, p in samples] == list(range(200))
@@ -247,3 +255,121 @@ def test_two_processes_any_order_and_restart(tmp_path: Path) -> None:
     finally:
         pub.kill()
         pub.wait()
+
+
+FROZEN_SUBSCRIBER = textwrap.dedent("""
+    import json, signal, sys, threading
+    from hil.telemetry import open_session
+    seqs, tally, stop = [], [], threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    def on(sample):
+        payload = json.loads(sample.payload.to_bytes())
+        (tally if str(sample.key_expr).endswith("/tally") else seqs).append(payload["seq"])
+    with open_session(sys.argv[1], role="record") as s:
+        sub = s.declare_subscriber("kiln-hil/kiln/**", on)
+        print("ready", flush=True)
+        while not tally and not stop.wait(0.05):
+            pass
+        print(json.dumps({"n": len(seqs), "gapless": seqs == list(range(len(seqs))),
+                          "tally": bool(tally)}), flush=True)
+""")
+
+
+def start_subscriber(cfg: Path) -> subprocess.Popen:
+    """FROZEN_SUBSCRIBER in a process of its own, once it has subscribed."""
+    sub = subprocess.Popen([sys.executable, "-c", FROZEN_SUBSCRIBER, str(cfg)],
+                           stdout=subprocess.PIPE, text=True)
+    if sub.stdout is None or sub.stdout.readline().strip() != "ready":
+        end_subscriber(sub)
+        raise AssertionError("the subscriber did not start")
+    return sub
+
+
+def end_subscriber(sub: subprocess.Popen) -> None:
+    if sub.poll() is None:
+        sub.send_signal(signal.SIGCONT)
+        sub.kill()
+        sub.wait()
+
+
+def _without_transport_settings(path: Path) -> None:
+    """Zenoh's own lease (10 s) and wait_before_close (5 s) instead of the shipped ones."""
+    text = path.read_text()
+    start = text.index("  transport: {")
+    end = text.index("\n  },\n", start) + len("\n  },\n")
+    path.write_text(text[:start] + text[end:])
+    assert json.loads(load_config(path, role="plant").get_json("transport/link/tx/lease")) \
+        == 10000
+
+
+@pytest.mark.parametrize("shipped", [True, False], ids=["shipped-config", "zenoh-defaults"])
+def test_a_subscriber_frozen_12_s_loses_nothing(tmp_path: Path, shipped: bool) -> None:
+    """A subscriber that takes no CPU for 12 s (SIGSTOP: a recorder last in line under the
+    real-time loops) gets every sample once it runs again: the shipped config's lease and
+    wait_before_close keep its link open.  Zenoh's defaults close it (its lease expires)
+    and drop what it had buffered, with no trace at either end but the missing samples; in
+    some runs the link was not made again, and everything after was lost too."""
+    cfg = peer_config(tmp_path)
+    if not shipped:
+        _without_transport_settings(cfg)
+    sub = start_subscriber(cfg)
+    try:
+        with open_session(cfg, role="plant") as session:
+            tel = Telemetry(session, rig="kiln", source="plant", queue_size=200_000)
+            assert tel.wait_for_subscribers("state", timeout=10)
+            pad, n = "x" * 300, 0
+
+            def publish_for(seconds: float) -> None:
+                nonlocal n
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:  # ~1,000 samples/s of ~350 bytes
+                    tel.publish("state", n * 1e-3, dT1=float(n), pad=pad)
+                    n += 1
+                    time.sleep(0.001)
+
+            publish_for(2.0)
+            sub.send_signal(signal.SIGSTOP)
+            publish_for(12.0)
+            sub.send_signal(signal.SIGCONT)
+            publish_for(2.0)
+            tel.close(timeout=30.0)
+        try:  # it ends once the tally is in; told to stop when that does not come
+            out, _ = sub.communicate(timeout=30 if shipped else 5)
+        except subprocess.TimeoutExpired:
+            sub.terminate()
+            out, _ = sub.communicate(timeout=30)
+    finally:
+        end_subscriber(sub)
+    got = json.loads(out)
+    assert tel.dropped == 0 and tel.published == n
+    if shipped:
+        assert got == {"n": n, "gapless": True, "tally": True}, (got, n)
+    else:  # the link was closed while the subscriber was stopped (its lease expired)
+        assert got["n"] < n - 1000, (got, n)
+
+
+def test_close_with_a_put_blocked_by_a_frozen_subscriber_returns_and_counts(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A subscriber frozen while the publisher closes: the sender thread is stuck in a put
+    (BLOCK, up to wait_before_close); ``close`` returns after its timeout, raises nothing
+    (undeclaring the publisher in use raised "Already borrowed") and counts the rest lost."""
+    cfg = peer_config(tmp_path)
+    sub = start_subscriber(cfg)
+    try:
+        with open_session(cfg, role="plant") as session:
+            tel = Telemetry(session, rig="kiln", source="plant", queue_size=100_000)
+            assert tel.wait_for_subscribers("state", timeout=10)
+            sub.send_signal(signal.SIGSTOP)
+            n, pad = 20_000, "x" * 2000  # 40 MB: more than the sockets hold
+            for i in range(n):
+                tel.publish("state", i * 1e-3, pad=pad)
+                time.sleep(0.0002)
+            tel.close(timeout=2.0)
+            returned_while_blocked = tel._thread is not None and tel._thread.is_alive()
+            sub.kill()  # the blocked put returns before the session closes
+            sub.wait()
+    finally:
+        end_subscriber(sub)
+    assert returned_while_blocked  # it did not wait out the put (30 s)
+    assert tel.dropped > 0 and tel.published + tel.dropped == n
+    assert "a put still blocked" in caplog.text and "no tally sent" in caplog.text

@@ -1,6 +1,6 @@
 """The telemetry path never takes the control path down (issues 6 and 7), on vcan0.
 
-Runs in ``hil sandbox`` at --speed 2, paper-set1, 60 s of control, twice, with the
+Runs in ``hil sandbox`` at --speed 1, paper-set1, 60 s of control, twice, with the
 emulator and the controller started here (telemetry on), not by `hil up`: once with
 ``hil record`` SIGKILLed mid-run and a warm replacement released after it, once with no
 Zenoh peer at all.  Killing the recorder must change no control figure against the
@@ -30,7 +30,6 @@ from test_up_vcan import (
     RIG,
     ROOT,
     RUNNING,
-    SPEED,
     daemons_load,
     need_vcan,
     plant_state_check,
@@ -45,6 +44,13 @@ trace_metrics = rigproc.trace_metrics
 
 
 SPAN5 = 60.0  # s of control in the recorder-kill and no-peer runs
+#: Real time: at 2x on a slow guest (2026-12-17, its CPU probe up to twice its best) the
+#: daemons skipped 9-12 % of their cycles without any recorder, and the recorders, rightly
+#: last in line (nice 10), lagged seconds behind the run; at 1x, 0 %.
+SPEED = 1.0
+#: Wall s between the killed recorder's taking in the plant's samples and its SIGKILL:
+#: its file must then hold them to within the flush period.
+KILL_AFTER_S = 5.0
 
 
 @dataclass
@@ -115,6 +121,14 @@ def release(d: rigproc.Daemon, timeout: float = rigproc.READY_TIMEOUT_S) -> None
     d.signal(signal.SIGUSR1)
 
 
+def wait_for_log(d: rigproc.Daemon, text: str,
+                 timeout: float = rigproc.READY_TIMEOUT_S) -> None:
+    deadline = time.monotonic() + timeout
+    while text not in d.log_text():
+        assert d.alive() and time.monotonic() < deadline, f"no {text!r}:\n{d.log_tail()}"
+        time.sleep(0.05)
+
+
 def stop_recorder(rec: rigproc.Daemon) -> int:
     rec.signal(signal.SIGTERM)
     return rec.wait(rigproc.STOP_TIMEOUT_S)
@@ -131,8 +145,10 @@ class KillRun(DaemonRun):
     restart_sim: float  # plant time when the second recorder was ready
 
     def starved(self) -> str | None:
-        """Also: the replacement recorder (warm, ready in 5-10 s of plant time on a quiet
-        guest) ready too late to record the run's last 20 s."""
+        """Also: the replacement recorder (warm: its imports and rerun's blueprint code
+        loaded before it stood by; ready 6-7 s wall after its release beside the daemons
+        on a slow guest, 20-27 s before the blueprint was built ahead) ready too late to
+        record the run's last 20 s."""
         why = super().starved()
         if why is None and self.restart_sim > rigproc.control_end(self.ctl, SPAN5) - 20:
             why = (f"the replacement recorder ready only at {self.restart_sim:.1f} s, "
@@ -164,7 +180,8 @@ def _kill_run(tmp: Path) -> KillRun:
             emu.wait_ready()
             t0_wall = float(emu.ready_file.read_text())  # wall time of the plant's tick 0
             ctl.wait_ready()
-            time.sleep(5.0)
+            wait_for_log(rec1, "publisher plant joined")
+            time.sleep(KILL_AFTER_S)
             kill_wall = time.time()
             rec1_rc = rec1.kill()
             time.sleep(0.5)

@@ -100,8 +100,11 @@ class UpRun:
 
     def why(self) -> str:
         tail = "\n".join(self.stderr.splitlines()[-15:])
+        rec = self.run_dir / "recorder.log"
+        rec_tail = "\n".join(rec.read_text(errors="replace").splitlines()[-12:]) \
+            if rec.exists() else "(none)"
         return (f"`{' '.join(self.argv)}` exit {self.rc}; {load_report(self.run_dir)}\n"
-                f"--- stderr tail ---\n{tail}")
+                f"--- stderr tail ---\n{tail}\n--- recorder.log tail ---\n{rec_tail}")
 
 
 def up_argv(run_dir: Path, *args: str) -> list[str]:
@@ -441,7 +444,7 @@ def test_cansend_setpoints_move_the_references(cansend_run: CansendRun) -> None:
     _, state = d["/controller/state/state"]
     run = state == RUNNING
     moved = np.flatnonzero(run & np.isclose(ref1, new1, atol=1e-6))
-    assert moved.size > 0, f"ref1 never {new1}: values {np.unique(ref1)}"
+    assert moved.size > 0, f"ref1 never {new1}: values {np.unique(ref1)}; {r.why()}"
     t_set = tc[moved[0]]
     before = run & (tc < t_set)  # the scenario's: 500 K, 650 K from t = 10 s
     assert before.any() and set(np.unique(ref1[before])) <= {500.0, 650.0}, \

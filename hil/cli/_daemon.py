@@ -14,6 +14,9 @@ from hil.config import Rig, Scenario, load_codec, load_rig, load_scenario, zenoh
 from hil.errors import ConfigError
 
 log = logging.getLogger("hil")
+#: How long a daemon's telemetry may take at exit to hand its queued samples to a
+#: recorder that lags (publishers block on a slow subscriber instead of dropping).
+TELEMETRY_CLOSE_S = 8.0
 
 
 def add_common(p: argparse.ArgumentParser, *, default_scenario: str = "paper-set2") -> None:
@@ -122,7 +125,7 @@ def opened(args: argparse.Namespace, setup: Setup, *, role: str,
         yield bus, codec, tel
     finally:
         if tel is not None:
-            tel.close()
+            tel.close(timeout=TELEMETRY_CLOSE_S)
         bus.shutdown()
 
 

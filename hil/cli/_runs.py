@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 from pathlib import Path
+
+from hil.sandbox import in_guest
 
 log = logging.getLogger("hil")
 
@@ -28,10 +29,6 @@ def add_run_options(p: argparse.ArgumentParser, *, duration: str, out: str) -> N
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help=f"runs and report (default {out})")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-
-
-def in_guest() -> bool:
-    return os.environ.get("KILN_HIL_SANDBOX") == "1"
 
 
 def run_in_sandbox_if_needed(args: argparse.Namespace, what: str) -> int | None:

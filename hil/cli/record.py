@@ -19,6 +19,8 @@ from types import FrameType
 from typing import Any
 from urllib.parse import quote
 
+from hil.daemon import TELEMETRY_NICE, lower_priority
+
 log = logging.getLogger(__name__)
 
 
@@ -43,6 +45,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="no footer (rerun's index of every chunk) at the end of the file: "
                    "the recorder's memory stays flat over hours instead of growing with the "
                    "chunks written; `rerun rrd optimize` adds one later")
+    p.add_argument("--nice", type=int, default=TELEMETRY_NICE, metavar="N",
+                   help=f"run at niceness N at least (default {TELEMETRY_NICE}: on a busy "
+                   "CPU the rig's daemons win; 0 keeps the one it was started with)")
     p.add_argument("--standby", action="store_true",
                    help="load everything, then wait for SIGUSR1 before opening the Zenoh "
                    "session and the file (a warm replacement for a recorder that is killed: "
@@ -139,12 +144,17 @@ class LiveViewer:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.recorder import DEFAULT_FLUSH_S, LIVE_FLUSH_S, open_recording, run_recorder
+    lower_priority(args.nice, "recorder")  # first: threads started later inherit it
+    from hil.recorder import DEFAULT_FLUSH_S, LIVE_FLUSH_S, open_recording, run_recorder, warm_up
     from hil.telemetry import DEFAULT_RIG, open_session
 
-    stop = threading.Event()
+    stop, hurry = threading.Event(), threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
+        if stop.is_set():  # the second one: no more waiting for late samples
+            log.info("recorder: %s again, finishing now", signal.Signals(signum).name)
+            hurry.set()
+            return
         log.info("recorder: %s, finishing the recording", signal.Signals(signum).name)
         stop.set()
 
@@ -164,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
     if args.standby:  # hil.recorder (rerun, zenoh) is imported by now: the costly part
         from hil.cli._daemon import standby
 
+        warm_up()
         if not standby(args, stop.is_set):
             return 0
     session = open_session(args.zenoh, role="record")
@@ -177,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
                              extra_sinks=[viewer.sink] if viewer else [])
         flush_s = args.flush_s or (LIVE_FLUSH_S if args.live else DEFAULT_FLUSH_S)
         stats = run_recorder(session, rec=rec, rig=rig, stop=stop, on_ready=ready,
-                             flush_s=flush_s)
+                             flush_s=flush_s, hurry=hurry)
     finally:
         session.close()
         if viewer is not None:

@@ -7,6 +7,8 @@ import logging
 import time
 from pathlib import Path
 
+from hil.daemon import TELEMETRY_NICE, lower_priority
+
 log = logging.getLogger("hil.tap")
 #: The tap runs at nice +10 beside real-time daemons: its socket holds ~30 s of the bus
 #: (a CAN frame costs about 1 kB of buffer in the kernel) while it waits for CPU.
@@ -30,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
     p.add_argument("--ready-file", type=Path, metavar="PATH")
     p.add_argument("--summary", type=Path, metavar="FILE.json")
+    p.add_argument("--nice", type=int, default=TELEMETRY_NICE, metavar="N",
+                   help=f"run at niceness N at least (default {TELEMETRY_NICE}: on a busy "
+                   "CPU the rig's daemons win; 0 keeps the one it was started with)")
     p.add_argument("--standby", action="store_true",
                    help="load everything, then wait for SIGUSR1 before opening the bus and "
                    "the telemetry (hil up's kill_tap: a warm replacement)")
@@ -37,6 +42,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    lower_priority(args.nice, "tap")  # first: threads started later inherit it
     import can
 
     from hil.bus import enlarge_rx_buffer, open_bus

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 
 from hil import PROJECT_ROOT
 from hil.cli._runs import NATIVE_SPEED, SANDBOX_SPEED, in_guest
+from hil.daemon import TELEMETRY_NICE
 from hil.faults import PROCESS_KINDS
 from hil.supervisor import Child
 
@@ -31,13 +32,6 @@ if TYPE_CHECKING:
     from hil.config import Rig
 
 log = logging.getLogger("hil.up")
-
-#: The recorder and the tap run at this lower priority: when CPU is short (one emulated
-#: CPU in the sandbox), the emulator and the controller must win, never the telemetry.
-TELEMETRY_NICE = 10
-#: wall: RSS growth is also given from this long after a start: past the recorder's first
-#: writes of every entity (telemetry.record_flush_s, 30 s) and their one-time allocations
-MEMORY_WARM_S = 60.0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -185,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.config import zenoh_config_path
     from hil.daemon import StopFlag, write_atomic
     from hil.errors import HilError
-    from hil.memory import MemoryLog
+    from hil.memory import WARM_S, MemoryLog
     from hil.supervisor import ChildFailed, Supervisor, describe_exit
 
     t_start = time.time()
@@ -306,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
             report[name] = json.loads(f.read_text())
     if injectors:
         report["faults"] = injectors[0].report()
-    report["memory"] = mem.report(warm_s=MEMORY_WARM_S)
+    report["memory"] = mem.report(warm_s=WARM_S)
     mem.write_csv(run_dir / "memory.csv")
     if rec is not None:
         report["record_footer"] = record_footer(rig, args)
