@@ -51,7 +51,14 @@ import rerun.blueprint as rrb
 import zenoh
 
 from hil.memory import rss_kib, trim_heap
-from hil.telemetry import KEY_PREFIX, TALLY_STREAM, key_expr, rig_selector, split_key
+from hil.telemetry import (
+    KEY_PREFIX,
+    TALLY_STREAM,
+    declare_delivery_queryable,
+    key_expr,
+    rig_selector,
+    split_key,
+)
 
 log = logging.getLogger(__name__)
 
@@ -575,6 +582,9 @@ def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
     sub = session.declare_subscriber(rig_selector(rig), on_data)
     token_sub = session.liveliness().declare_subscriber(f"{KEY_PREFIX}/{rig}/*", on_token,
                                                         history=True)
+    # Closing publishers wait for this answer before their session drops what is
+    # still in the sockets (Telemetry.close).
+    delivery = declare_delivery_queryable(session, rig)
     try:
         log.info("recorder ready (subscribed to %s)", rig_selector(rig))
         if on_ready is not None:
@@ -598,7 +608,7 @@ def run_recorder(session: zenoh.Session, *, rec: rr.RecordingStream, rig: str,
                     next_trim = time.monotonic() + TRIM_S
         _drain(recorder, drain_s, hurry)
     finally:
-        for s in (sub, token_sub):
+        for s in (sub, token_sub, delivery):
             try:
                 s.undeclare()
             except zenoh.ZError as exc:

@@ -121,26 +121,38 @@ _PUBLISHED = re.compile(r"telemetry [^/\s]+/(\w+): (?:(\d+) samples lost \((\d+)
                         r"|(\d+) samples published, none lost here)")
 
 
-def telemetry_published(run_dir: Path) -> dict[str, dict[str, int]]:
+_DELIVERED = re.compile(r"telemetry [^/\s]+/(\w+): (every sample reached \d+ recorder"
+                        r"|no recorder confirmed the tally)")
+
+
+def telemetry_published(run_dir: Path) -> dict[str, dict[str, Any]]:
     """Per source, what its Telemetry said at close (``published``, ``dropped`` in its
-    own queue), from the daemons' and the tap's logs: what the recorder should have got."""
-    out: dict[str, dict[str, int]] = {}
+    own queue, ``delivered``: a recorder confirmed it had every sample, True / False /
+    None when none was asked), from the daemons' and the tap's logs: what the recorder
+    should have got."""
+    out: dict[str, dict[str, Any]] = {}
     for name in ("emulator.log", "controller.log", "tap.log"):
         f = run_dir / name
         if not f.exists():
             continue
-        for m in _PUBLISHED.finditer(f.read_text(errors="replace")):
+        text = f.read_text(errors="replace")
+        delivered = {m.group(1): m.group(2).startswith("every")
+                     for m in _DELIVERED.finditer(text)}
+        for m in _PUBLISHED.finditer(text):
             lost, pub, clean = m.group(2), m.group(3), m.group(4)
-            out[m.group(1)] = {"published": int(pub or clean), "dropped": int(lost or 0)}
+            out[m.group(1)] = {"published": int(pub or clean), "dropped": int(lost or 0),
+                               "delivered": delivered.get(m.group(1))}
     return out
 
 
-def _published_line(pub: dict[str, dict[str, int]], rec: dict[str, Any]) -> str:
+def _published_line(pub: dict[str, dict[str, Any]], rec: dict[str, Any]) -> str:
     if not pub:
         return "- published: no publisher's count in the logs"
     total = sum(p["published"] for p in pub.values())
-    parts = ", ".join(f"{k} {p['published']} ({p['dropped']} dropped in its queue)"
-                      for k, p in sorted(pub.items()))
+    said = {True: "; the recorder confirmed it had them all",
+            False: "; no recorder confirmed it had them all", None: ""}
+    parts = ", ".join(f"{k} {p['published']} ({p['dropped']} dropped in its queue"
+                      f"{said[p.get('delivered')]})" for k, p in sorted(pub.items()))
     line = f"- published (each publisher's own count at close): {parts}; {total} in all"
     if all(isinstance(rec.get(k), int) for k in ("received", "lost", "untallied")):
         # A tally that arrived counts as received but is not in ``published``; every

@@ -21,6 +21,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -68,6 +69,33 @@ def key_expr(*, rig: str, source: str, stream: str) -> str:
 def rig_selector(rig: str) -> str:
     """The selector matching every stream of a rig."""
     return f"{KEY_PREFIX}/{_check_chunk('rig', rig)}/**"
+
+
+def delivery_key(rig: str) -> str:
+    """Where recorders answer a closing publisher (:meth:`Telemetry.close`).  A verbatim
+    chunk (``@``): no ``**`` of a subscriber matches it."""
+    return f"{KEY_PREFIX}/{_check_chunk('rig', rig)}/@delivered"
+
+
+def declare_delivery_queryable(session: zenoh.Session, rig: str,
+                               on_query: Callable[[str], None] | None = None,
+                               ) -> zenoh.Queryable:
+    """A recorder's answer to the query a publisher makes after its tally: the query
+    travels the link behind every sample put before it, so answering it says that they
+    all reached this process.  ``on_query`` gets the asking publisher's source."""
+    key = delivery_key(rig)
+
+    def answer(query: zenoh.Query) -> None:
+        payload = query.payload
+        source = payload.to_bytes().decode(errors="replace") if payload is not None else ""
+        if on_query is not None:
+            on_query(source)
+        try:
+            query.reply(key, b"delivered")
+        except zenoh.ZError as exc:
+            log.debug("delivery reply to %s: %s", source, exc)
+
+    return session.declare_queryable(key, answer)
 
 
 def split_key(key: str) -> tuple[str, str, str]:
@@ -195,6 +223,7 @@ class Telemetry:
         self.published = 0
         self.dropped = 0
         self.nan_encoded = 0
+        self.delivered: bool | None = None
         self._session = session
         self._queue: deque[tuple[str, dict[str, object]]] = deque()
         self._lock = threading.Lock()
@@ -264,10 +293,17 @@ class Telemetry:
                 return False
             time.sleep(0.01)
 
-    def close(self, *, timeout: float = 2.0) -> None:
-        """Send what is queued (for at most ``timeout`` s) and the tally, then undeclare.
-        Idempotent.  No tally when the queue could not be sent in time (the link is stuck:
-        a recorder then reports that the publisher left without one)."""
+    def close(self, *, timeout: float = 2.0, deliver_timeout: float | None = None) -> None:
+        """Send what is queued (for at most ``timeout`` s) and the tally, wait (at most
+        ``deliver_timeout`` s, default ``timeout``) until the recorders say they have it,
+        then undeclare.  Idempotent.
+
+        The wait is for samples already handed to Zenoh: a lagging recorder leaves them in
+        the sockets (a few MB per link, thousands of samples), and a session that closes
+        drops them, the tally with them.  No tally when the queue could not be sent in time
+        (the link is stuck: a recorder then reports that the publisher left without one).
+        ``delivered``: True when a recorder answered, False when none did in time, None
+        when no recorder was there to ask."""
         with self._lock:
             if self._closed:
                 return
@@ -291,8 +327,8 @@ class Telemetry:
                       "is stuck, the rest is dropped and no tally sent", self.rig,
                       self.source, timeout + 1.0)
         else:
-            if self._session is not None and not self._abort:
-                self._put_tally()
+            if self._session is not None and not self._abort and self._put_tally():
+                self._await_delivery(timeout if deliver_timeout is None else deliver_timeout)
             for pub in list(self._publishers.values()):
                 self._undeclare(pub)
         self._publishers.clear()
@@ -306,17 +342,48 @@ class Telemetry:
             log.info("telemetry %s/%s: %d samples published, none lost here", self.rig,
                      self.source, self.published)
 
-    def _put_tally(self) -> None:
+    def _put_tally(self) -> bool:
         with self._lock:
             sample = {"t": self._last_t, "seq": 0, "sent": dict(self._seq)}
         pub = self._publisher(TALLY_STREAM)
         if pub is None:
-            return
+            return False
         try:
             pub.put(encode_sample(sample)[0])
         except zenoh.ZError as exc:
             self._error_once("put", "telemetry %s/%s: put failed: %s", self.source,
                              TALLY_STREAM, exc)
+            return False
+        return True
+
+    def _await_delivery(self, timeout: float) -> None:
+        """Ask the recorders (:func:`declare_delivery_queryable`) whether the tally reached
+        them; the answer comes once they have read everything before it."""
+        assert self._session is not None
+        t0 = time.monotonic()
+        answers = 0
+        try:
+            replies = self._session.get(
+                delivery_key(self.rig), target=zenoh.QueryTarget.ALL, timeout=timeout,
+                payload=self.source, congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.DATA)
+            for reply in replies:
+                answers += reply.ok is not None
+        except zenoh.ZError as exc:
+            self._error_once("deliver", "telemetry %s/%s: asking the recorders failed: %s",
+                             self.rig, self.source, exc)
+            return
+        waited = time.monotonic() - t0
+        if answers:
+            self.delivered = True
+            log.info("telemetry %s/%s: every sample reached %d recorder(s) (%.2f s after the "
+                     "tally)", self.rig, self.source, answers, waited)
+        elif waited >= 0.9 * timeout:
+            self.delivered = False
+            log.warning("telemetry %s/%s: no recorder confirmed the tally within %.1f s (one "
+                        "lags): what is still on its way is lost unless it gets there while "
+                        "the session closes (Zenoh waits up to 10 s), and the recorder counts "
+                        "that loss only if the tally does", self.rig, self.source, timeout)
 
     def __enter__(self) -> Telemetry:
         return self

@@ -111,12 +111,20 @@ def test_published_counts_show_what_never_reached_the_recorder(tmp_path: Path) -
     from hil.soak import _published_line, telemetry_published
 
     (tmp_path / "emulator.log").write_text(
+        "x WARNING hil.telemetry: telemetry kiln/plant: no recorder confirmed the tally "
+        "within 8.0 s (one lags): ...\n"
         "x INFO hil.telemetry: telemetry kiln/plant: 1000 samples published, none lost here\n")
     (tmp_path / "controller.log").write_text(
+        "x INFO hil.telemetry: telemetry kiln/controller: every sample reached 1 recorder(s) "
+        "(0.02 s after the tally)\n"
         "x ERROR hil.telemetry: telemetry kiln/controller: 15 samples lost (900 published)\n")
+    (tmp_path / "tap.log").write_text(
+        "x INFO hil.telemetry: telemetry kiln/bus: 7 samples published, none lost here\n")
     pub = telemetry_published(tmp_path)
-    assert pub == {"plant": {"published": 1000, "dropped": 0},
-                   "controller": {"published": 900, "dropped": 15}}
+    assert pub == {"plant": {"published": 1000, "dropped": 0, "delivered": False},
+                   "controller": {"published": 900, "dropped": 15, "delivered": True},
+                   "bus": {"published": 7, "dropped": 0, "delivered": None}}
+    del pub["bus"]
     (tmp_path / "recorder.log").write_text(
         "x ERROR hil.recorder: recorder: 1601 samples received, 1601 recorded, 50 lost (0 at "
         "the end), 0 malformed, 0 missed before start, 0 publisher restarts, 1 left without "
@@ -128,3 +136,5 @@ def test_published_counts_show_what_never_reached_the_recorder(tmp_path: Path) -
     line = _published_line(pub, rec)
     assert "1900 in all" in line and "nor counted lost by the recorder: 250" in line, line
     assert "1 of 2 tallies arrived" in line
+    assert "controller 900 (15 dropped in its queue; the recorder confirmed it had them all)" \
+        in line and "plant 1000 (0 dropped in its queue; no recorder confirmed" in line, line

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
 import signal
@@ -259,7 +260,7 @@ def test_two_processes_any_order_and_restart(tmp_path: Path) -> None:
 
 FROZEN_SUBSCRIBER = textwrap.dedent("""
     import json, signal, sys, threading
-    from hil.telemetry import open_session
+    from hil.telemetry import declare_delivery_queryable, open_session
     seqs, tally, stop = [], [], threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     def on(sample):
@@ -267,6 +268,8 @@ FROZEN_SUBSCRIBER = textwrap.dedent("""
         (tally if str(sample.key_expr).endswith("/tally") else seqs).append(payload["seq"])
     with open_session(sys.argv[1], role="record") as s:
         sub = s.declare_subscriber("kiln-hil/kiln/**", on)
+        if sys.argv[2:] == ["answer"]:  # as hil record does
+            delivery = declare_delivery_queryable(s, "kiln")
         print("ready", flush=True)
         while not tally and not stop.wait(0.05):
             pass
@@ -275,14 +278,27 @@ FROZEN_SUBSCRIBER = textwrap.dedent("""
 """)
 
 
-def start_subscriber(cfg: Path) -> subprocess.Popen:
-    """FROZEN_SUBSCRIBER in a process of its own, once it has subscribed."""
-    sub = subprocess.Popen([sys.executable, "-c", FROZEN_SUBSCRIBER, str(cfg)],
+def start_subscriber(cfg: Path, *, answer: bool = False) -> subprocess.Popen:
+    """FROZEN_SUBSCRIBER in a process of its own, once it has subscribed; ``answer``: it
+    answers closing publishers as a recorder does."""
+    sub = subprocess.Popen([sys.executable, "-c", FROZEN_SUBSCRIBER, str(cfg),
+                            *(["answer"] if answer else [])],
                            stdout=subprocess.PIPE, text=True)
     if sub.stdout is None or sub.stdout.readline().strip() != "ready":
         end_subscriber(sub)
         raise AssertionError("the subscriber did not start")
     return sub
+
+
+def subscriber_result(sub: subprocess.Popen, *, timeout: float) -> dict:
+    """What FROZEN_SUBSCRIBER got: it ends once the tally is in, and is told to stop
+    when that does not come within ``timeout`` s."""
+    try:
+        out, _ = sub.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        sub.terminate()
+        out, _ = sub.communicate(timeout=30)
+    return json.loads(out)
 
 
 def end_subscriber(sub: subprocess.Popen) -> None:
@@ -333,19 +349,54 @@ def test_a_subscriber_frozen_12_s_loses_nothing(tmp_path: Path, shipped: bool) -
             sub.send_signal(signal.SIGCONT)
             publish_for(2.0)
             tel.close(timeout=30.0)
-        try:  # it ends once the tally is in; told to stop when that does not come
-            out, _ = sub.communicate(timeout=30 if shipped else 5)
-        except subprocess.TimeoutExpired:
-            sub.terminate()
-            out, _ = sub.communicate(timeout=30)
+        got = subscriber_result(sub, timeout=30 if shipped else 5)
     finally:
         end_subscriber(sub)
-    got = json.loads(out)
     assert tel.dropped == 0 and tel.published == n
     if shipped:
         assert got == {"n": n, "gapless": True, "tally": True}, (got, n)
     else:  # the link was closed while the subscriber was stopped (its lease expired)
         assert got["n"] < n - 1000, (got, n)
+
+
+@pytest.mark.parametrize("case", ["recorder-answers", "recorder-too-late", "no-answer"])
+def test_close_waits_until_a_lagging_recorder_has_every_sample(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture, case: str) -> None:
+    """A recorder stopped when the publisher closes, resumed 3 s later: ``close`` waits
+    for its answer (to the query behind the tally) and it gets every sample and the tally.
+    Waiting 1 s only, ``close`` says that none confirmed.  A plain subscriber does not
+    answer: ``close`` returns at once, ``delivered`` None (what is in the sockets then rests
+    on the session's close, which waits up to Zenoh's 10 s)."""
+    cfg = peer_config(tmp_path)
+    sub = start_subscriber(cfg, answer=case != "no-answer")
+    try:
+        with open_session(cfg, role="plant") as session:
+            tel = Telemetry(session, rig="kiln", source="plant", queue_size=100_000)
+            assert tel.wait_for_subscribers("state", timeout=10)
+            sub.send_signal(signal.SIGSTOP)
+            n, pad = 5000, "x" * 300  # ~1.7 MB: less than the sockets hold, no put blocks
+            for i in range(n):
+                tel.publish("state", i * 1e-3, pad=pad)
+            resume = threading.Timer(3.0, sub.send_signal, (signal.SIGCONT,))
+            resume.start()
+            with caplog.at_level(logging.INFO, logger="hil.telemetry"):
+                tel.close(timeout=10.0,
+                          deliver_timeout=1.0 if case == "recorder-too-late" else 30.0)
+            waited = not resume.is_alive()  # the subscriber had been resumed
+            resume.join()
+        got = subscriber_result(sub, timeout=10)
+    finally:
+        end_subscriber(sub)
+    assert tel.dropped == 0 and tel.published == n
+    if case == "recorder-answers":
+        assert waited and tel.delivered is True, caplog.text
+        assert "every sample reached 1 recorder" in caplog.text
+        assert got == {"n": n, "gapless": True, "tally": True}, (got, n)
+    elif case == "recorder-too-late":
+        assert not waited and tel.delivered is False, caplog.text
+        assert "no recorder confirmed the tally within 1.0 s" in caplog.text
+    else:
+        assert not waited and tel.delivered is None, caplog.text
 
 
 def test_close_with_a_put_blocked_by_a_frozen_subscriber_returns_and_counts(
