@@ -21,7 +21,6 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -77,19 +76,15 @@ def delivery_key(rig: str) -> str:
     return f"{KEY_PREFIX}/{_check_chunk('rig', rig)}/@delivered"
 
 
-def declare_delivery_queryable(session: zenoh.Session, rig: str,
-                               on_query: Callable[[str], None] | None = None,
-                               ) -> zenoh.Queryable:
+def declare_delivery_queryable(session: zenoh.Session, rig: str) -> zenoh.Queryable:
     """A recorder's answer to the query a publisher makes after its tally: the query
     travels the link behind every sample put before it, so answering it says that they
-    all reached this process.  ``on_query`` gets the asking publisher's source."""
+    all reached this process."""
     key = delivery_key(rig)
 
     def answer(query: zenoh.Query) -> None:
-        payload = query.payload
+        payload = query.payload  # the asking publisher's source
         source = payload.to_bytes().decode(errors="replace") if payload is not None else ""
-        if on_query is not None:
-            on_query(source)
         try:
             query.reply(key, b"delivered")
         except zenoh.ZError as exc:
@@ -299,9 +294,10 @@ class Telemetry:
         then undeclare.  Idempotent.
 
         The wait is for samples already handed to Zenoh: a lagging recorder leaves them in
-        the sockets (a few MB per link, thousands of samples), and a session that closes
-        drops them, the tally with them.  No tally when the queue could not be sent in time
-        (the link is stuck: a recorder then reports that the publisher left without one).
+        the sockets (a few MB per link, thousands of samples), and a closing session waits
+        for them at most 10 s (Zenoh's), then drops them, the tally with them.  No tally
+        when the queue could not be sent in time (the link is stuck: a recorder then
+        reports that the publisher left without one).
         ``delivered``: True when a recorder answered, False when none did in time, None
         when no recorder was there to ask."""
         with self._lock:
