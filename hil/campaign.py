@@ -211,28 +211,26 @@ def load_trace(run_dir: Path) -> dict[str, Any] | None:
     return tr
 
 
+def _log_matches(run_dir: Path, pattern: str, line_re: re.Pattern[str]) -> list[re.Match]:
+    """Every match of ``line_re`` in the logs ``run_dir/pattern`` (a process's restarts
+    write ``NAME.2.log`` and so on), file by file."""
+    return [m for f in sorted(run_dir.glob(pattern))
+            for line in f.read_text(errors="replace").splitlines()
+            if (m := line_re.search(line))]
+
+
 def controller_transitions(run_dir: Path) -> list[tuple[float, str, str]]:
     """(plant time, new state, fault) of every controller state change in its logs."""
-    out = []
-    for f in sorted(run_dir.glob("controller*.log")):
-        for line in f.read_text(errors="replace").splitlines():
-            m = CTRL_LINE.search(line)
-            if m:
-                out.append((float(m.group(1)), m.group(3), m.group(4)))
-    return sorted(out)
+    return sorted((float(m.group(1)), m.group(3), m.group(4))
+                  for m in _log_matches(run_dir, "controller*.log", CTRL_LINE))
 
 
 def watchdog_trips(run_dir: Path) -> list[tuple[float, float]]:
     """(plant time, seconds since the last valid command) of every watchdog trip in the
     emulator's logs: how long the plant really went without a command, which a kill's
     time does not say (a starved controller may have sent its last one earlier)."""
-    out = []
-    for f in sorted(run_dir.glob("emulator*.log")):
-        for line in f.read_text(errors="replace").splitlines():
-            m = TRIP_LINE.search(line)
-            if m:
-                out.append((float(m.group(1)), float(m.group(2))))
-    return sorted(out)
+    return sorted((float(m.group(1)), float(m.group(2)))
+                  for m in _log_matches(run_dir, "emulator*.log", TRIP_LINE))
 
 
 def heatcmd_on_wire(bus_log: Path, codec: Any) -> tuple[set, set, int]:
