@@ -171,12 +171,12 @@ def _term_as_interrupt() -> Any:
 
 def run_up(name: str, out: Path, *, scenario: str, duration: float, speed: float,
            faults: Sequence[str], config: Path | None, timeout: float,
-           up_args: Sequence[str] = ()) -> dict[str, Any]:
-    """``hil up`` (recorded, tapped) as a subprocess with these faults and ``up_args``;
-    its JSON report plus wall time."""
+           up_args: Sequence[str] = (), bus: str = "native") -> dict[str, Any]:
+    """``hil up`` (recorded, tapped) as a subprocess on ``bus`` with these faults and
+    ``up_args``; its JSON report plus wall time."""
     run_dir = out / name
     run_dir.mkdir(parents=True, exist_ok=True)
-    argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", "up", "--bus", "native",
+    argv = [sys.executable, "-m", "hil.cli", "--log-level", "INFO", "up", "--bus", bus,
             "--scenario", scenario, "--duration", str(duration), "--speed", str(speed),
             "--record", str(run_dir / "run.rrd"), "--tap", "--run-dir", str(run_dir), "--json",
             "--no-review", *up_args]  # the analysis here reads the files, not the review

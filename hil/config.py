@@ -15,6 +15,7 @@ consulted only for bus values the rig file leaves out (see :mod:`hil.bus`).
 
 from __future__ import annotations
 
+import os
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -312,6 +313,15 @@ def load_codec(rig: Rig, rig_file: Path | None = None):  # -> hil.codec.Codec
         raise ConfigError(f"{where}: key 'bus.dbc': {exc}") from None
 
 
+#: Overrides every process's Zenoh config file: ``hil up`` sets it for the rig in the
+#: sandbox when the recorder runs on the host (the roles' addresses on the host link).
+ZENOH_CONFIG_ENV = "KILN_HIL_ZENOH_CONFIG"
+
+
 def zenoh_config_path(rig: Rig) -> Path:
+    """The Zenoh config file: $KILN_HIL_ZENOH_CONFIG if set, else the rig file's."""
+    override = os.environ.get(ZENOH_CONFIG_ENV)
+    if override:
+        return Path(override)
     p = Path(rig.telemetry.zenoh_config)
     return p if p.is_absolute() else CONFIG_DIR / p

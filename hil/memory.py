@@ -141,6 +141,8 @@ class MemoryLog:
         self.clock = clock
         self.series: list[Series] = []
         self._last = -float("inf")
+        #: wall time (time.time) of the first sample: puts two logs on one timeline
+        self.wall0: float | None = None
 
     def sample(self, procs: dict[str, int], *, force: bool = False) -> None:
         """One sample of each ``name -> pid`` (alive ones), if the period has passed."""
@@ -148,6 +150,8 @@ class MemoryLog:
         if not force and now - self._last < self.period_s:
             return
         self._last = now
+        if self.wall0 is None:
+            self.wall0 = time.time()
         for name, pid in procs.items():
             both = rss_anon_kib(pid)
             if both is None:

@@ -19,7 +19,9 @@ How one run works:
   so files a test writes there (``tmp_path``) are visible on both sides.  The
   flip side: paths under ``/run`` or ``/dev/shm`` are the guest's own.
 * The guest has loopback (IPv4 only) and the vcan channels asked for; no other
-  network.  ``veth`` is loaded too, so a payload (root in the guest) can make
+  network, unless the caller gives it a point-to-point link to the host
+  (:mod:`hil.hostlink`, its ``eth0``), which goes nowhere else.  ``veth`` is
+  loaded too, so a payload (root in the guest) can make
   network namespaces joined by veth pairs (``ip netns add``; see
   tests/test_multihost_vcan.py); they exist only inside the guest.
 * The payload's exit status, not the guest's, is returned.  SIGINT/SIGTERM to the
@@ -49,6 +51,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from hil.errors import BusError, SandboxError
+from hil.hostlink import HostLink
 
 log = logging.getLogger(__name__)
 
@@ -136,6 +139,8 @@ class GuestPlan:
     cwd: Path
     env: Mapping[str, str]
     cmd: tuple[str, ...]
+    #: the guest's end of a host link (:mod:`hil.hostlink`): ``eth0``'s address/prefix
+    eth0: str | None = None
 
 
 def render_init(plan: GuestPlan) -> str:
@@ -153,6 +158,10 @@ def render_init(plan: GuestPlan) -> str:
     mods = " ".join(q(str(m)) for m in plan.modules)
     opt_mods = " ".join(q(str(m)) for m in plan.optional_modules)
     channels = " ".join(q(c) for c in plan.channels)
+    eth0 = "" if plan.eth0 is None else (
+        "v6=/proc/sys/net/ipv6/conf/eth0/disable_ipv6; [[ -e $v6 ]] && echo 1 > $v6\n"
+        f"ip addr add {q(plan.eth0)} dev eth0 && ip link set eth0 up "
+        f"|| fail \"cannot configure eth0 ({plan.eth0})\"\n")
     return f"""#!/bin/bash
 # kiln-hil sandbox init, PID 1 of a User-Mode Linux guest (generated per run).
 export PATH={q(GUEST_PATH)}
@@ -169,7 +178,7 @@ for m in {opt_mods}; do [[ -f $m ]] && {{ insmod "$m" || fail "insmod $m"; }}; d
 for ch in {channels}; do
     ip link add dev "$ch" type vcan && ip link set up "$ch" || fail "cannot create $ch"
 done
-cd {q(str(plan.cwd))} || fail {q(f"cd {plan.cwd}")}
+{eth0}cd {q(str(plan.cwd))} || fail {q(f"cd {plan.cwd}")}
 mkfifo /run/kiln-tick || fail "mkfifo"
 (
     exec 9<>/run/kiln-tick
@@ -316,10 +325,11 @@ def _stop_uml(proc: subprocess.Popen[bytes]) -> None:
     proc.wait()
 
 
-def _uml_argv(uml: Path, *, mem: str, init: Path, umid: str, uml_dir: Path) -> list[str]:
+def _uml_argv(uml: Path, *, mem: str, init: Path, umid: str, uml_dir: Path,
+              link: HostLink | None = None) -> list[str]:
     return [str(uml), f"mem={mem}", "rootfstype=hostfs", "rootflags=/", "rw",
             f"init={init}", "con=null", "con0=null,fd:1", f"umid={umid}",
-            f"uml_dir={uml_dir}"]
+            f"uml_dir={uml_dir}", *([link.uml_arg()] if link is not None else [])]
 
 
 def _supervise(proc: subprocess.Popen[bytes], run_dir: Path, tails: list[_Tail],
@@ -393,10 +403,12 @@ def guest_cpu(cpu: int | None, allowed: set[int] | None = None,
 def run_in_sandbox(cmd: list[str], *, cwd: Path | None = None,
                    env: dict[str, str] | None = None, timeout: float | None = None,
                    mem: str = "1500M", channels: tuple[str, ...] = ("vcan0",),
-                   uml: str | Path | None = None, cpu: int | None = None) -> int:
+                   uml: str | Path | None = None, cpu: int | None = None,
+                   link: HostLink | None = None) -> int:
     """Run ``cmd`` inside a UML guest with vcan ``channels`` up; return its exit status.
 
-    The guest is pinned to one host CPU (:func:`guest_cpu`).
+    The guest is pinned to one host CPU (:func:`guest_cpu`).  With ``link``
+    (:func:`hil.hostlink.host_link`) its ``eth0`` is the guest's end of that link.
 
     ``cwd`` defaults to the current directory and ``env`` to ``os.environ`` (so a
     venv's python works inside), plus ``KILN_HIL_SANDBOX=1`` and
@@ -417,20 +429,21 @@ def run_in_sandbox(cmd: list[str], *, cwd: Path | None = None,
                          modules=tuple(kernel / m for m in REQUIRED_MODULES),
                          optional_modules=tuple(kernel / m for m in OPTIONAL_MODULES),
                          channels=tuple(channels), cwd=work_dir.resolve(), env=merged_env,
-                         cmd=tuple(cmd))
-        return _boot(binary, plan, mem=mem, timeout=timeout, cpu=pin)
+                         cmd=tuple(cmd),
+                         eth0=None if link is None else f"{link.guest}/{link.prefix}")
+        return _boot(binary, plan, mem=mem, timeout=timeout, cpu=pin, link=link)
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
 
 
 def _boot(binary: Path, plan: GuestPlan, *, mem: str, timeout: float | None,
-          cpu: int | None = None) -> int:
+          cpu: int | None = None, link: HostLink | None = None) -> int:
     run_dir = plan.run_dir
     init = run_dir / "init.sh"
     init.write_text(render_init(plan))
     init.chmod(0o755)
     umid = f"kiln-hil-{os.getpid()}-{secrets.token_hex(4)}"
-    argv = _uml_argv(binary, mem=mem, init=init, umid=umid, uml_dir=run_dir / "uml")
+    argv = _uml_argv(binary, mem=mem, init=init, umid=umid, uml_dir=run_dir / "uml", link=link)
     console = run_dir / "console.log"
     tails = [_Tail(run_dir / "stdout", sys.stdout), _Tail(run_dir / "stderr", sys.stderr)]
     deadline = None if timeout is None else time.monotonic() + timeout

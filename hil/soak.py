@@ -292,7 +292,7 @@ def markdown(res: dict[str, Any], meta: dict[str, Any]) -> str:
 def run_soak(*, out: Path, speed: float, scenario: str = SCENARIO,
              duration: float = DURATION_S, every: float = EVERY_S, config: Path | None = None,
              where: str = "", command: str = "hil soak", footer: bool = False,
-             ) -> tuple[dict[str, Any], str]:
+             bus: str = "native", up_args: tuple[str, ...] = ()) -> tuple[dict[str, Any], str]:
     from hil.campaign import run_up
     from hil.config import load_rig
 
@@ -301,7 +301,9 @@ def run_soak(*, out: Path, speed: float, scenario: str = SCENARIO,
     out.mkdir(parents=True, exist_ok=True)
     rep = run_up("soak", out, scenario=scenario, duration=duration, speed=speed, faults=faults,
                  config=config, timeout=1.5 * duration / speed + 600,
-                 up_args=() if footer else ("--no-footer",))
+                 up_args=(*up_args, *(() if footer else ("--no-footer",))), bus=bus)
+    if rep.get("recorder_where"):
+        where = f"{where}; the recorder on the {rep['recorder_where']}"
     meta = {"scenario": scenario, "duration_s": duration, "speed": speed, "every_s": every,
             "fault_s": FAULT_S, "fault_list": faults, "date": time.strftime("%Y-%m-%d %H:%M"),
             "where": where, "command": command,

@@ -112,6 +112,16 @@ def _canonical_role(role: str) -> str:
     return role
 
 
+def _read_config(config_path: Path | None) -> tuple[Path, zenoh.Config]:
+    path = Path(config_path) if config_path is not None else DEFAULT_ZENOH_CONFIG
+    if not path.is_file():
+        raise ConfigError(f"{path}: Zenoh config file not found")
+    try:
+        return path, zenoh.Config.from_file(str(path))
+    except (zenoh.ZError, ValueError) as exc:
+        raise ConfigError(f"{path}: invalid Zenoh config: {exc}") from exc
+
+
 def load_config(config_path: Path | None, *, role: str) -> zenoh.Config:
     """The Zenoh config of ``config_path`` (default :data:`DEFAULT_ZENOH_CONFIG`) for ``role``.
 
@@ -120,13 +130,7 @@ def load_config(config_path: Path | None, *, role: str) -> zenoh.Config:
     the file is switched off; peers never keep Zenoh's ``tcp/[::]:0`` default.
     """
     role = _canonical_role(role)
-    path = Path(config_path) if config_path is not None else DEFAULT_ZENOH_CONFIG
-    if not path.is_file():
-        raise ConfigError(f"{path}: Zenoh config file not found")
-    try:
-        cfg = zenoh.Config.from_file(str(path))
-    except (zenoh.ZError, ValueError) as exc:
-        raise ConfigError(f"{path}: invalid Zenoh config: {exc}") from exc
+    path, cfg = _read_config(config_path)
 
     def get(key: str) -> Any:
         return json.loads(cfg.get_json(key))
@@ -151,6 +155,36 @@ def load_config(config_path: Path | None, *, role: str) -> zenoh.Config:
     elif mode == "peer" and isinstance(get("listen/endpoints"), dict):
         cfg.insert_json5("listen/endpoints", json.dumps([_EPHEMERAL_LISTEN]))
     return cfg
+
+
+def write_relocated_config(config_path: Path | None, out: Path, *, hosts: dict[str, str],
+                           default_host: str) -> Path:
+    """Write to ``out`` the Zenoh config of ``config_path`` with its roles moved: each
+    role's endpoint on ``hosts[role]`` (``default_host`` for the others), same port.
+
+    For a rig split over two kernels (``hil up``'s recorder on the host, the daemons in
+    the sandbox, joined by :mod:`hil.hostlink`): the same file serves both sides, since
+    a role listens on its own endpoint and connects to the others'.
+    """
+    path, cfg = _read_config(config_path)
+    meta: Any = json.loads(cfg.get_json(_ROLE_TABLE_KEY)) or {}
+    table = meta.get(_ROLE_TABLE_PATH[0], {}).get(_ROLE_TABLE_PATH[1], {})
+    if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+        raise ConfigError(f"{path}: metadata.kiln_hil.roles must map role names to endpoints")
+    if not table:
+        raise ConfigError(f"{path}: no metadata.kiln_hil.roles to move to the host link")
+    moved = {}
+    for name, endpoint in table.items():
+        proto, sep, addr = endpoint.partition("/")
+        host, colon, port = addr.rpartition(":")
+        if not (sep and colon and host and port.isdigit()):
+            raise ConfigError(f"{path}: metadata.kiln_hil.roles.{name}: {endpoint!r} is not "
+                              "PROTO/HOST:PORT")
+        moved[name] = f"{proto}/{hosts.get(name, default_host)}:{port}"
+    meta[_ROLE_TABLE_PATH[0]][_ROLE_TABLE_PATH[1]] = moved
+    cfg.insert_json5(_ROLE_TABLE_KEY, json.dumps(meta))
+    out.write_text(str(cfg))
+    return out
 
 
 def open_session(config_path: Path | None, *, role: str) -> zenoh.Session:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from uml import require_uml
 
 from hil.errors import SandboxError
 from hil.sandbox import INSTALL_HINT, find_uml, guest_cpu, run_in_sandbox
@@ -33,14 +34,7 @@ TRICKY = "a 'b' \"c\" $HOME `x` \\ \nline two"
 
 @pytest.fixture(scope="module", autouse=True)
 def _uml() -> None:
-    if os.environ.get("KILN_HIL_SANDBOX") == "1":
-        pytest.skip("already inside the sandbox (no UML in UML)")
-    try:
-        find_uml()
-    except SandboxError as exc:
-        if os.environ.get("KILN_HIL_REQUIRE_SANDBOX") == "1":  # scripts/test.sh: never skip
-            pytest.fail(str(exc))
-        pytest.skip(str(exc))
+    require_uml()
 
 
 @dataclass(frozen=True)

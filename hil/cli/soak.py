@@ -7,7 +7,8 @@ a door opened) every --every seconds.  Reports the resident memory of each
 process at the start, after a minute and at the end, the overruns, the CAN frames
 and telemetry samples lost, and the plant's safety.  Writes DIR/soak.md and
 DIR/soak.json; exits 1 when a safety property is violated.  Without vcan on this
-kernel it runs inside the UML sandbox (at --speed 2).
+kernel the rig runs inside the UML sandbox (at --speed 2), its recorder on the host
+where it can (``hil up --recorder``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import sys
 from pathlib import Path
 
 from hil import PROJECT_ROOT
-from hil.cli._runs import add_run_options, run_in_sandbox_if_needed, speed_and_where
+from hil.cli._runs import SANDBOX_SPEED, add_run_options, in_guest, speed_and_where
 
 log = logging.getLogger("hil.soak")
 
@@ -36,6 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="end the recording with rerun's footer (its chunk index, which the "
                    "recorder keeps in memory until the end); by default a soak records "
                    "without it, as hil up --no-footer")
+    p.add_argument("--recorder", choices=["auto", "guest", "host"], default="auto",
+                   help="without native vcan: where the recorder runs (hil up --recorder)")
     p.set_defaults(func=run)
 
 
@@ -59,14 +62,20 @@ def run(args: argparse.Namespace) -> int:
     if args.analyze:
         res, md = soak.reanalyze(out, config=args.config)
         return _write(out, res, md, as_json=args.json)
-    rc = run_in_sandbox_if_needed(args, "soak")
-    if rc is not None:
-        return rc
-    speed, where = speed_and_where(args)
+    from hil import sandbox
+
+    up_args: tuple[str, ...] = ()
+    if in_guest() or sandbox.vcan_available("vcan0"):
+        speed, where = speed_and_where(args)
+        bus = "native"
+    else:  # hil up boots the sandbox itself, with its recorder where --recorder says
+        speed, bus = args.speed or SANDBOX_SPEED, "sandbox"
+        where = "UML sandbox, vcan0"
+        up_args = ("--recorder", args.recorder)
     command = "hil " + " ".join(a for a in sys.argv[1:])
     res, md = soak.run_soak(out=out, speed=speed, scenario=scenario, duration=duration,
                             every=every, config=args.config, command=command,
-                            where=where, footer=args.footer)
+                            where=where, footer=args.footer, bus=bus, up_args=up_args)
     return _write(out, res, md, as_json=args.json)
 
 

@@ -8,7 +8,9 @@ ends the run, the others are stopped cleanly, and the exit status says so.
 At the end, the metrics of ``hil review`` computed from the recording.
 
 ``--bus auto`` uses native SocketCAN vcan0 where the kernel has it (creating it
-if permitted), and otherwise runs the whole rig inside ``hil sandbox``.
+if permitted), and otherwise runs the rig inside ``hil sandbox``: the daemons in
+the guest, the recorder on the host over a link into it where one can be made
+(``--recorder``; see hil/cli/_host_recorder.py), so that it has a CPU of its own.
 """
 
 from __future__ import annotations
@@ -54,6 +56,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="also run the passive bus tap (decoded frames into the recording, "
                    "raw trace to <run-dir>/bus.log)")
     p.add_argument("--bus", choices=["auto", "native", "sandbox"], default="auto")
+    p.add_argument("--recorder", choices=["auto", "guest", "host"], default="auto",
+                   help="in the sandbox, where the recorder runs: on the host, on a CPU "
+                   "of its own, over a link into the guest (auto: where a tap device can "
+                   "be made and no kill_recorder fault is asked for), or in the guest "
+                   "beside the loop")
+    p.add_argument("--recorder-outside", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--channel", default=None, help="CAN channel (default: the rig file's)")
     p.add_argument("--force", action="store_true", help="run an infeasible design anyway")
     p.add_argument("--run-dir", type=Path, metavar="DIR",
@@ -132,22 +140,65 @@ def _bus_mode(args: argparse.Namespace, channel: str) -> str:
     return "sandbox"
 
 
-def _in_sandbox(argv: list[str], args: argparse.Namespace) -> int:
+def _without(argv: list[str], *options: str) -> list[str]:
+    """``argv`` less each of ``options`` (with its value, as ``--opt V`` or ``--opt=V``)."""
+    out: list[str] = []
+    skip = False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in options:
+            skip = True
+        elif not any(a.startswith(f"{o}=") for o in options):
+            out.append(a)
+    return out
+
+
+def _in_sandbox(argv: list[str], args: argparse.Namespace, rig: Rig, sc) -> int:
+    from hil.cli import _host_recorder
+    from hil.errors import ConfigError
     from hil.sandbox import run_in_sandbox
 
-    inner = [sys.executable, "-m", "hil.cli", *argv]
-    inner = [a for a in inner if not a.startswith("--bus=")]
-    if "--bus" in inner:
-        i = inner.index("--bus")
-        del inner[i:i + 2]
-    inner += ["--bus", "native"]
+    inner = [sys.executable, "-m", "hil.cli", *_without(argv, "--bus", "--recorder"),
+             "--bus", "native"]
     if args.speed is None:
         inner += ["--speed", str(SANDBOX_SPEED)]
     elif args.speed > SANDBOX_SPEED * 1.5:
         log.warning("--speed %g in the sandbox: its single emulated CPU sustains about %g; "
                     "expect overruns and stale-data trips", args.speed, SANDBOX_SPEED)
     log.info("no vcan on this kernel: running the rig inside the UML sandbox")
-    return run_in_sandbox(inner, cwd=Path.cwd(), timeout=None)
+    why_not = ("--recorder guest" if args.recorder == "guest"
+               else _host_recorder.unsuitable(args, rig))
+    if args.recorder == "host" and why_not is not None:
+        raise ConfigError(f"--recorder host: {why_not}")
+    if why_not is not None:
+        if args.record is not None:
+            log.info("the recorder runs in the guest: %s", why_not)
+        return run_in_sandbox(inner, cwd=Path.cwd(), timeout=None)
+    run_dir = (args.run_dir or default_run_dir(sc.name)).resolve()
+    return _host_recorder.run(inner, args, rig, run_dir=run_dir,
+                              recorder_argv=recorder_argv(_python(), args.record.resolve(),
+                                                          rig, args, run_dir))
+
+
+def default_run_dir(scenario: str) -> Path:
+    return PROJECT_ROOT / "out" / "runs" / f"{time.strftime('%Y%m%d-%H%M%S')}-{scenario}"
+
+
+def _python() -> list[str]:
+    """This CLI as a child process, at this process's log level."""
+    return [sys.executable, "-m", "hil.cli", "--log-level", logging.getLevelName(
+        logging.root.level) if logging.root.level else "INFO"]
+
+
+def recorder_argv(py: list[str], rec: Path, rig: Rig, args: argparse.Namespace,
+                  run_dir: Path) -> list[str]:
+    """``hil record`` for this run (without ``--zenoh``: the caller's)."""
+    return [*py, "record", "--out", str(rec), "--rig", rig.rig.name,
+            "--ready-file", str(run_dir / "recorder.ready"),
+            "--flush-s", str(record_flush_s(rig, live=args.live)),
+            *(["--live"] if args.live else []),
+            *([] if record_footer(rig, args) else ["--no-footer"])]
 
 
 class Progress:
@@ -187,17 +238,15 @@ def run(args: argparse.Namespace) -> int:
     channel = args.channel or rig.bus.channel or "vcan0"
     mode = _bus_mode(args, channel)
     if mode == "sandbox" and not in_guest():
-        return _in_sandbox(sys.argv[1:] if args is not None else [], args)
+        return _in_sandbox(sys.argv[1:] if args is not None else [], args, rig, sc)
 
     if args.speed is None:
         args.speed = SANDBOX_SPEED if in_guest() else NATIVE_SPEED
     stop = StopFlag().install()
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_dir = args.run_dir or PROJECT_ROOT / "out" / "runs" / f"{stamp}-{sc.name}"
+    run_dir = args.run_dir or default_run_dir(sc.name)
     run_dir.mkdir(parents=True, exist_ok=True)
     duration = args.duration or sc.duration_s
-    py = [sys.executable, "-m", "hil.cli", "--log-level", logging.getLevelName(
-        logging.root.level) if logging.root.level else "INFO"]
+    py = _python()
     common = ["--scenario", str(_scenario_path(args.scenario)), "--speed", str(args.speed),
               "--channel", channel]
     for text in args.fault:
@@ -212,20 +261,16 @@ def run(args: argparse.Namespace) -> int:
                     if c.proc is not None and c.returncode is None}, force=force)
 
     failure: str | None = None
-    rec = args.record.resolve() if args.record else None
+    # --recorder-outside: hil up on the host runs it (hil.cli._host_recorder)
+    rec = args.record.resolve() if args.record and not args.recorder_outside else None
     ready_timeout = 60.0
     injectors: list[Injector] = []
     try:
         if rec is not None:
             rec.parent.mkdir(parents=True, exist_ok=True)
-            r = Child("recorder", [*py, "record", "--out", str(rec), "--rig", rig.rig.name,
-                                   "--zenoh", str(zenoh_config_path(rig)),
-                                   "--ready-file", str(run_dir / "recorder.ready"),
-                                   "--flush-s", str(record_flush_s(rig, live=args.live)),
-                                   *(["--live"] if args.live else []),
-                                   *([] if record_footer(rig, args) else ["--no-footer"])],
-                      run_dir,
-                      nice=TELEMETRY_NICE)
+            r = Child("recorder", [*recorder_argv(py, rec, rig, args, run_dir),
+                                   "--zenoh", str(zenoh_config_path(rig))],
+                      run_dir, nice=TELEMETRY_NICE)
             sup.start(r, ready_timeout=ready_timeout)
         if args.tap:
             tp = Child("tap", [*py, "tap", "--speed", str(args.speed), "--channel", channel,
@@ -301,14 +346,20 @@ def run(args: argparse.Namespace) -> int:
     if injectors:
         report["faults"] = injectors[0].report()
     report["memory"] = mem.report(warm_s=WARM_S)
+    report["memory_t0_wall"] = mem.wall0
     mem.write_csv(run_dir / "memory.csv")
-    if rec is not None:
+    if args.record is not None:
         report["record_footer"] = record_footer(rig, args)
     ctl = report.get("controller")
     if isinstance(ctl, dict) and ctl.get("first_control_wall"):
         report["time_to_first_control_s"] = ctl["first_control_wall"] - t_start
     # Written before the review, which can take long (or fail): nothing of the run is lost.
     write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str) + "\n")
+    if args.recorder_outside:  # the host side reviews and reports, once it has stopped it
+        if failure:
+            print(f"error: {failure}", file=sys.stderr)
+            return stop.exit_code or 1
+        return 0
     replaced = sorted(rec.parent.glob(f"{rec.stem}.*{rec.suffix}")) if rec is not None else []
     if rec is not None and replaced and injectors and injectors[0].restarts.get("recorder"):
         # kill_recorder: the run is split over the killed recorder's file and its
@@ -328,7 +379,7 @@ def run(args: argparse.Namespace) -> int:
             report["metrics"] = review_recording(rec)
         except HilError as exc:
             failure = failure or f"review of {rec} failed: {exc}"
-    _print_report(report, as_json=args.json)
+    print_report(report, as_json=args.json)
     if failure:
         print(f"error: {failure}", file=sys.stderr)
         return stop.exit_code or 1
@@ -354,7 +405,7 @@ def _scenario_path(name_or_path: str) -> Path:
     return resolve_scenario(name_or_path).resolve()
 
 
-def _print_report(report: dict, *, as_json: bool) -> None:
+def print_report(report: dict, *, as_json: bool) -> None:
     if as_json:
         print(json.dumps(report, indent=2, default=str))
         return
