@@ -6,6 +6,8 @@ the reason, where this host cannot) and boot a real guest over it.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import ipaddress
 import json
 import os
@@ -14,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -221,3 +224,24 @@ def test_sigterm_stops_the_guest_then_the_host_recorder_and_the_file_is_whole(
     report = json.loads((run_dir / "report.json").read_text())
     assert report["memory"]["recorder"][0]["samples"] >= 5
     assert _devices() == before
+
+
+def test_a_link_that_cannot_be_made_falls_back_to_the_guest(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from hil.cli import _host_recorder
+
+    @contextlib.contextmanager
+    def refused() -> Iterator[None]:
+        raise SandboxError("no host link to the sandbox: ip tuntap add khil0: "
+                           "Operation not permitted")
+        yield
+
+    monkeypatch.setattr(hostlink, "host_link", refused)
+    args = argparse.Namespace(record=tmp_path / "r.rrd")
+    calls: list[str] = []
+    rc = _host_recorder.run([], args, None, run_dir=tmp_path / "run",  # type: ignore[arg-type]
+                            recorder_argv=[], fallback=lambda: calls.append("guest") or 7)
+    assert (rc, calls) == (7, ["guest"])
+    with pytest.raises(SandboxError, match="Operation not permitted"):  # --recorder host
+        _host_recorder.run([], args, None, run_dir=tmp_path / "run",  # type: ignore[arg-type]
+                           recorder_argv=[])

@@ -13,12 +13,14 @@ figures and the review of the recording to the run's report.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from hil.config import ZENOH_CONFIG_ENV, Rig, zenoh_config_path
@@ -45,13 +47,17 @@ def unsuitable(args: argparse.Namespace, rig: Rig) -> str | None:
 
 
 def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
-        recorder_argv: list[str]) -> int:
+        recorder_argv: list[str], fallback: Callable[[], int] | None = None) -> int:
     """Run ``inner`` (``hil up`` for the guest) in the sandbox with the recorder
-    (``recorder_argv`` less its Zenoh config) here; the exit status of the run."""
+    (``recorder_argv`` less its Zenoh config) here; the exit status of the run.
+
+    Where the link cannot be made after all (say, root without CAP_NET_ADMIN), the
+    run is ``fallback()`` if given (the recorder in the guest), else a SandboxError.
+    """
     from hil import sandbox
     from hil.cli.up import print_report
     from hil.daemon import StopFlag, write_atomic
-    from hil.errors import HilError
+    from hil.errors import HilError, SandboxError
     from hil.hostlink import host_link
     from hil.memory import WARM_S
     from hil.telemetry import write_relocated_config
@@ -59,14 +65,22 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
     run_dir.mkdir(parents=True, exist_ok=True)
     rec = args.record.resolve()
     rec.parent.mkdir(parents=True, exist_ok=True)
-    stop = StopFlag().install()
     cpu = sandbox.guest_cpu(None)
     others = set(os.sched_getaffinity(0)) - ({cpu} if cpu is not None else set())
-    sup = Supervisor(run_dir, stop=stop, grace=STOP_GRACE_S)
     mem = MemoryLog(period_s=1.0, clock=time.time)
     failure: str | None = None
     rc = 1
-    with host_link() as link:
+    stack = contextlib.ExitStack()
+    try:
+        link = stack.enter_context(host_link())
+    except SandboxError as exc:
+        if fallback is None:
+            raise
+        log.warning("%s: the recorder runs in the guest", exc)
+        return fallback()
+    with stack:
+        stop = StopFlag().install()
+        sup = Supervisor(run_dir, stop=stop, grace=STOP_GRACE_S)
         zcfg = write_relocated_config(zenoh_config_path(rig), run_dir / "zenoh-link.json5",
                                       hosts={"record": link.host}, default_host=link.guest)
         r = Child("recorder", [*recorder_argv, "--zenoh", str(zcfg)], run_dir)

@@ -171,14 +171,18 @@ def _in_sandbox(argv: list[str], args: argparse.Namespace, rig: Rig, sc) -> int:
                else _host_recorder.unsuitable(args, rig))
     if args.recorder == "host" and why_not is not None:
         raise ConfigError(f"--recorder host: {why_not}")
+    def in_guest_only() -> int:
+        return run_in_sandbox(inner, cwd=Path.cwd(), timeout=None)
+
     if why_not is not None:
         if args.record is not None:
             log.info("the recorder runs in the guest: %s", why_not)
-        return run_in_sandbox(inner, cwd=Path.cwd(), timeout=None)
+        return in_guest_only()
     run_dir = (args.run_dir or default_run_dir(sc.name)).resolve()
     return _host_recorder.run(inner, args, rig, run_dir=run_dir,
                               recorder_argv=recorder_argv(_python(), args.record.resolve(),
-                                                          rig, args, run_dir))
+                                                          rig, args, run_dir),
+                              fallback=in_guest_only if args.recorder == "auto" else None)
 
 
 def default_run_dir(scenario: str) -> Path:
