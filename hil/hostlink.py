@@ -17,9 +17,10 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import ipaddress
+import itertools
 import logging
 import os
-import secrets
+import re
 import shutil
 import subprocess
 import tempfile
@@ -35,6 +36,10 @@ log = logging.getLogger(__name__)
 NETWORK = ipaddress.ip_network("10.213.0.0/16")
 PREFIX = 30
 TUN_DEVICE = Path("/dev/net/tun")
+#: ``khil<pid>x<n>``: the process that made it, so that a link left by a killed one
+#: can be told from a live one's and removed.
+DEVICE_RE = re.compile(r"khil(?P<pid>\d+)x\d+")
+_serial = itertools.count()
 
 
 @dataclass(frozen=True)
@@ -102,6 +107,21 @@ def _disable_ipv6(device: str) -> None:
         knob.write_text("1\n")
 
 
+def remove_stale(net: Path = Path("/sys/class/net")) -> list[str]:
+    """Remove the tap devices of links whose process is gone (killed before it could
+    remove them); the names removed."""
+    removed = []
+    for dev in sorted(p.name for p in net.iterdir()) if net.is_dir() else []:
+        m = DEVICE_RE.fullmatch(dev)
+        if m is None or Path(f"/proc/{m['pid']}").exists():
+            continue
+        if _ip("link", "del", dev).returncode == 0:
+            log.warning("removed the tap device %s left by a host link of process %s, "
+                        "which is gone", dev, m["pid"])
+            removed.append(dev)
+    return removed
+
+
 @contextlib.contextmanager
 def host_link() -> Iterator[HostLink]:
     """A tap device with the host's end of a fresh link, removed on exit.
@@ -111,8 +131,9 @@ def host_link() -> Iterator[HostLink]:
     reason = unavailable()
     if reason is not None:
         raise SandboxError(f"no host link to the sandbox: {reason}")
-    device = f"khil{secrets.token_hex(4)}"  # 12 characters of the kernel's 15
+    device = f"khil{os.getpid()}x{next(_serial)}"  # within the kernel's 15 characters
     with _lock():
+        remove_stale()
         block = free_block(_used_addresses())
         host, guest = (str(a) for a in block.hosts())
         made = _ip("tuntap", "add", "dev", device, "mode", "tap")

@@ -245,3 +245,19 @@ def test_a_link_that_cannot_be_made_falls_back_to_the_guest(
     with pytest.raises(SandboxError, match="Operation not permitted"):  # --recorder host
         _host_recorder.run([], args, None, run_dir=tmp_path / "run",  # type: ignore[arg-type]
                            recorder_argv=[])
+
+
+def test_a_link_left_by_a_killed_process_is_removed_by_the_next() -> None:
+    _needs_link()
+    dead = next(p for p in range(999_999, 100_000, -1) if not Path(f"/proc/{p}").exists())
+    stale, live = f"khil{dead}x0", f"khil{os.getpid()}x999"
+    for dev in (stale, live):
+        subprocess.run(["ip", "tuntap", "add", "dev", dev, "mode", "tap"], check=True)
+    try:
+        with host_link() as link:  # its own device, and the dead process's removed
+            assert link.device.startswith(f"khil{os.getpid()}x")
+            names = _devices()
+            assert stale not in names and live in names
+    finally:
+        for dev in (stale, live):
+            subprocess.run(["ip", "link", "del", dev], capture_output=True, check=False)
