@@ -17,6 +17,7 @@ import contextlib
 import json
 import logging
 import os
+import signal
 import sys
 import threading
 import time
@@ -107,7 +108,7 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
                                          "--recorder-outside"],
                                         cwd=Path.cwd(), env=env, timeout=None, cpu=cpu,
                                         link=link)
-        except ChildFailed as exc:
+        except (ChildFailed, SandboxError) as exc:  # the guest's own failure included
             failure = str(exc)
         except KeyboardInterrupt:
             failure = "stopped by signal"
@@ -115,7 +116,7 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
             sampling.set()
             if r.proc is not None:
                 mem.sample({"recorder": r.proc.pid}, force=True)
-                code = sup.stop_one(r, sig=2)  # SIGINT: flush and close the file
+                code = sup.stop_one(r, sig=signal.SIGINT)  # flush and close the file
                 if code != 0 and failure is None:
                     failure = (f"recorder {describe_exit(code)}; its log ({r.log_file}):\n"
                                f"{r.tail()}")
