@@ -168,7 +168,8 @@ def write_relocated_config(config_path: Path | None, out: Path, *, hosts: dict[s
     """
     path, cfg = _read_config(config_path)
     meta: Any = json.loads(cfg.get_json(_ROLE_TABLE_KEY)) or {}
-    table = meta.get(_ROLE_TABLE_PATH[0], {}).get(_ROLE_TABLE_PATH[1], {})
+    ours = meta.get(_ROLE_TABLE_PATH[0]) if isinstance(meta, dict) else None
+    table = ours.get(_ROLE_TABLE_PATH[1], {}) if isinstance(ours, dict) else {}
     if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
         raise ConfigError(f"{path}: metadata.kiln_hil.roles must map role names to endpoints")
     if not table:

@@ -261,3 +261,17 @@ def test_a_link_left_by_a_killed_process_is_removed_by_the_next() -> None:
     finally:
         for dev in (stale, live):
             subprocess.run(["ip", "link", "del", dev], capture_output=True, check=False)
+
+
+def test_a_router_config_keeps_the_recorder_in_the_guest(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from hil.cli._host_recorder import unsuitable
+    from hil.config import ZENOH_CONFIG_ENV, load_rig
+
+    args = argparse.Namespace(record=Path("x.rrd"), faults=[])
+    monkeypatch.setenv(ZENOH_CONFIG_ENV, str(ROOT / "config" / "zenoh-router.json5"))
+    why = unsuitable(args, load_rig())
+    assert why is not None and "zenoh-router.json5: no metadata.kiln_hil.roles" in why
+    monkeypatch.delenv(ZENOH_CONFIG_ENV)
+    assert unsuitable(args, load_rig()) == (None if hostlink.unavailable() is None else
+                                            f"no host link: {hostlink.unavailable()}")

@@ -19,14 +19,17 @@ import logging
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 from hil.config import ZENOH_CONFIG_ENV, Rig, zenoh_config_path
+from hil.errors import ConfigError
 from hil.memory import MemoryLog
 from hil.supervisor import Child, ChildFailed, Supervisor, describe_exit
+from hil.telemetry import write_relocated_config
 
 log = logging.getLogger("hil.up")
 
@@ -43,6 +46,12 @@ def unsuitable(args: argparse.Namespace, rig: Rig) -> str | None:
         return "nothing to record"
     if any(f.kind == "kill_recorder" for f in args.faults):
         return "a kill_recorder fault (hil up kills and restarts it in the guest)"
+    with tempfile.TemporaryDirectory() as tmp:
+        try:  # the Zenoh config must have a role table to move (not a router's)
+            write_relocated_config(zenoh_config_path(rig), Path(tmp) / "z.json5",
+                                   hosts={}, default_host="10.213.0.2")
+        except ConfigError as exc:
+            return f"the Zenoh config cannot be moved to the link: {exc}"
     reason = unavailable()
     return None if reason is None else f"no host link: {reason}"
 
@@ -61,7 +70,6 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
     from hil.errors import HilError, SandboxError
     from hil.hostlink import host_link
     from hil.memory import WARM_S
-    from hil.telemetry import write_relocated_config
 
     run_dir.mkdir(parents=True, exist_ok=True)
     rec = args.record.resolve()
