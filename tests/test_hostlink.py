@@ -189,7 +189,7 @@ def test_hil_up_records_on_the_host(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr[-3000:]
     report = json.loads(res.stdout[res.stdout.index("{"):])
     assert report["recorder_where"].startswith("host")
-    assert "recorder" not in report["exit_codes"]  # not a child of the guest's hil up
+    assert report["exit_codes"]["recorder"] == 0  # stopped by the host side, after the rest
     assert report["metrics"]["diverged"] is False  # the review, of the host's file
     mem = report["memory"]
     assert {"recorder", "emulator", "controller", "tap"} <= set(mem)

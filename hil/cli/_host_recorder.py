@@ -79,6 +79,7 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
     mem = MemoryLog(period_s=1.0, clock=time.time)
     failure: str | None = None
     rc = 1
+    code: int | None = None
     stack = contextlib.ExitStack()
     try:
         link = stack.enter_context(host_link())
@@ -122,6 +123,8 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
             failure = "stopped by signal"
         finally:
             sampling.set()
+            if sampler.is_alive():
+                sampler.join(5.0)
             if r.proc is not None:
                 mem.sample({"recorder": r.proc.pid}, force=True)
                 code = sup.stop_one(r, sig=signal.SIGINT)  # flush and close the file
@@ -130,6 +133,8 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
                                f"{r.tail()}")
     report = _merge_report(run_dir, mem, warm_s=WARM_S)
     report["recorder_where"] = f"host, over {link.host} <-> {link.guest}"
+    if code is not None:  # stopped here, after the guest's children
+        report.setdefault("exit_codes", {})["recorder"] = code
     write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str) + "\n")
     if rec.exists() and not args.no_review:
         try:
