@@ -122,6 +122,16 @@ def _read_config(config_path: Path | None) -> tuple[Path, zenoh.Config]:
         raise ConfigError(f"{path}: invalid Zenoh config: {exc}") from exc
 
 
+def _role_table(path: Path, cfg: zenoh.Config) -> dict[str, str]:
+    """The file's ``metadata.kiln_hil.roles`` ({} when it has none), checked."""
+    table: Any = json.loads(cfg.get_json(_ROLE_TABLE_KEY)) or {}
+    for part in _ROLE_TABLE_PATH:
+        table = table.get(part, {}) if isinstance(table, dict) else {}
+    if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+        raise ConfigError(f"{path}: metadata.kiln_hil.roles must map role names to endpoints")
+    return table
+
+
 def load_config(config_path: Path | None, *, role: str) -> zenoh.Config:
     """The Zenoh config of ``config_path`` (default :data:`DEFAULT_ZENOH_CONFIG`) for ``role``.
 
@@ -137,13 +147,9 @@ def load_config(config_path: Path | None, *, role: str) -> zenoh.Config:
 
     if get("scouting/multicast/enabled") is None:
         cfg.insert_json5("scouting/multicast/enabled", "false")
-    table: Any = get(_ROLE_TABLE_KEY) or {}
-    for part in _ROLE_TABLE_PATH:
-        table = table.get(part, {}) if isinstance(table, dict) else {}
+    table = _role_table(path, cfg)
     mode = get("mode") or "peer"
     if table:
-        if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
-            raise ConfigError(f"{path}: metadata.kiln_hil.roles must map role names to endpoints")
         own = table.get(role)
         if role != TOOL_ROLE and own is None:
             raise ConfigError(f"{path}: metadata.kiln_hil.roles has no endpoint for role {role!r}")
@@ -157,21 +163,18 @@ def load_config(config_path: Path | None, *, role: str) -> zenoh.Config:
     return cfg
 
 
-def write_relocated_config(config_path: Path | None, out: Path, *, hosts: dict[str, str],
-                           default_host: str) -> Path:
-    """Write to ``out`` the Zenoh config of ``config_path`` with its roles moved: each
-    role's endpoint on ``hosts[role]`` (``default_host`` for the others), same port.
+def relocated_config(config_path: Path | None, *, hosts: dict[str, str],
+                     default_host: str) -> zenoh.Config:
+    """The Zenoh config of ``config_path`` with its roles moved: each role's endpoint on
+    ``hosts[role]`` (``default_host`` for the others), same port.  ConfigError when the
+    file has no role table to move (a router's) or an endpoint is not PROTO/HOST:PORT.
 
     For a rig split over two kernels (``hil up``'s recorder on the host, the daemons in
     the sandbox, joined by :mod:`hil.hostlink`): the same file serves both sides, since
     a role listens on its own endpoint and connects to the others'.
     """
     path, cfg = _read_config(config_path)
-    meta: Any = json.loads(cfg.get_json(_ROLE_TABLE_KEY)) or {}
-    ours = meta.get(_ROLE_TABLE_PATH[0]) if isinstance(meta, dict) else None
-    table = ours.get(_ROLE_TABLE_PATH[1], {}) if isinstance(ours, dict) else {}
-    if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
-        raise ConfigError(f"{path}: metadata.kiln_hil.roles must map role names to endpoints")
+    table = _role_table(path, cfg)
     if not table:
         raise ConfigError(f"{path}: no metadata.kiln_hil.roles to move to the host link")
     moved = {}
@@ -182,9 +185,16 @@ def write_relocated_config(config_path: Path | None, out: Path, *, hosts: dict[s
             raise ConfigError(f"{path}: metadata.kiln_hil.roles.{name}: {endpoint!r} is not "
                               "PROTO/HOST:PORT")
         moved[name] = f"{proto}/{hosts.get(name, default_host)}:{port}"
+    meta = json.loads(cfg.get_json(_ROLE_TABLE_KEY))  # a dict: it holds the table
     meta[_ROLE_TABLE_PATH[0]][_ROLE_TABLE_PATH[1]] = moved
     cfg.insert_json5(_ROLE_TABLE_KEY, json.dumps(meta))
-    out.write_text(str(cfg))
+    return cfg
+
+
+def write_relocated_config(config_path: Path | None, out: Path, *, hosts: dict[str, str],
+                           default_host: str) -> Path:
+    """:func:`relocated_config` written to ``out`` (JSON, which Zenoh reads as JSON5)."""
+    out.write_text(str(relocated_config(config_path, hosts=hosts, default_host=default_host)))
     return out
 
 

@@ -19,7 +19,6 @@ import logging
 import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -29,7 +28,7 @@ from hil.config import ZENOH_CONFIG_ENV, Rig, zenoh_config_path
 from hil.errors import ConfigError
 from hil.memory import MemoryLog
 from hil.supervisor import Child, ChildFailed, Supervisor, describe_exit
-from hil.telemetry import write_relocated_config
+from hil.telemetry import relocated_config, write_relocated_config
 
 log = logging.getLogger("hil.up")
 
@@ -46,12 +45,10 @@ def unsuitable(args: argparse.Namespace, rig: Rig) -> str | None:
         return "nothing to record"
     if any(f.kind == "kill_recorder" for f in args.faults):
         return "a kill_recorder fault (hil up kills and restarts it in the guest)"
-    with tempfile.TemporaryDirectory() as tmp:
-        try:  # the Zenoh config must have a role table to move (not a router's)
-            write_relocated_config(zenoh_config_path(rig), Path(tmp) / "z.json5",
-                                   hosts={}, default_host="10.213.0.2")
-        except ConfigError as exc:
-            return f"the Zenoh config cannot be moved to the link: {exc}"
+    try:  # the Zenoh config must have a role table to move (not a router's)
+        relocated_config(zenoh_config_path(rig), hosts={}, default_host="10.213.0.2")
+    except ConfigError as exc:
+        return f"the Zenoh config cannot be moved to the link: {exc}"
     reason = unavailable()
     return None if reason is None else f"no host link: {reason}"
 
@@ -65,9 +62,9 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
     run is ``fallback()`` if given (the recorder in the guest), else a SandboxError.
     """
     from hil import sandbox
-    from hil.cli.up import print_report
+    from hil.cli.up import print_report, review_into
     from hil.daemon import StopFlag, write_atomic
-    from hil.errors import HilError, SandboxError
+    from hil.errors import SandboxError
     from hil.hostlink import host_link
     from hil.memory import WARM_S
 
@@ -136,16 +133,9 @@ def run(inner: list[str], args: argparse.Namespace, rig: Rig, *, run_dir: Path,
     if code is not None:  # stopped here, after the guest's children
         report.setdefault("exit_codes", {})["recorder"] = code
     write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str) + "\n")
-    if rec.exists() and not args.no_review:
-        try:
-            from hil.review import review_recording
-
-            report["recording"] = str(rec)
-            report["metrics"] = review_recording(rec)
-        except HilError as exc:
-            failure = failure or f"review of {rec} failed: {exc}"
-    elif rec.exists():
-        report["recording"] = str(rec)
+    if rec.exists():
+        reviewed = review_into(report, rec, review=not args.no_review)
+        failure = failure or reviewed
     print_report(report, as_json=args.json)
     if failure:
         print(f"error: {failure}", file=sys.stderr)

@@ -233,7 +233,6 @@ class Progress:
 def run(args: argparse.Namespace) -> int:
     from hil.config import zenoh_config_path
     from hil.daemon import StopFlag, write_atomic
-    from hil.errors import HilError
     from hil.memory import WARM_S, MemoryLog
     from hil.supervisor import ChildFailed, Supervisor, describe_exit
 
@@ -373,21 +372,30 @@ def run(args: argparse.Namespace) -> int:
         files = ", ".join(recs)
         print(f"the recorder was killed and replaced: the run is in {files}; review each "
               "with `hil review`", file=sys.stderr)
-    elif rec is not None and rec.exists() and args.no_review:
-        report["recording"] = str(rec)
     elif rec is not None and rec.exists():
-        try:
-            from hil.review import review_recording
-
-            report["recording"] = str(rec)
-            report["metrics"] = review_recording(rec)
-        except HilError as exc:
-            failure = failure or f"review of {rec} failed: {exc}"
+        reviewed = review_into(report, rec, review=not args.no_review)
+        failure = failure or reviewed
     print_report(report, as_json=args.json)
     if failure:
         print(f"error: {failure}", file=sys.stderr)
         return stop.exit_code or 1
     return 0
+
+
+def review_into(report: dict, rec: Path, *, review: bool) -> str | None:
+    """Put the recording (and with ``review``, ``hil review``'s metrics of it) into
+    ``report``; the failure, if the review failed."""
+    from hil.errors import HilError
+    from hil.review import review_recording
+
+    report["recording"] = str(rec)
+    if not review:
+        return None
+    try:
+        report["metrics"] = review_recording(rec)
+    except HilError as exc:
+        return f"review of {rec} failed: {exc}"
+    return None
 
 
 def record_footer(rig: Rig, args: argparse.Namespace) -> bool:
