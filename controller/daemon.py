@@ -50,13 +50,23 @@ from hil.protocol.enums import CtrlState, Override
 from hil.runtime.events import EventLog
 from hil.runtime.inject import FaultyBus
 from hil.runtime.loop import FixedRateLoop, RollingStats, Tick, apply_realtime
-from hil.runtime.node import SESSION_UNDER_CONTROL, Clock, Node, Publisher
+from hil.runtime.node import SESSION_UNDER_CONTROL, Clock, Node, Publisher, sender_period
 from hil.runtime.process import StopFlag, write_json
+from hil.runtime.secure import PrivilegedRx
 
 log = logging.getLogger("controller")
 
-RECEIVES = ("PlantTemps", "PlantStatus", "PlantClock", "PlantSession", "SetPoints")
+RECEIVES = (
+    "PlantTemps",
+    "PlantStatus",
+    "PlantClock",
+    "PlantSession",
+    "SetPoints",
+    "SetPointsAuth",
+)
 STATUS_FRAMES = ("CtrlStatus", "CtrlGains", "CtrlSliding")
+#: What the plant sends every tick or status period (SetPoints is the operator's).
+PLANT_CYCLIC = ("PlantTemps", "PlantStatus", "PlantClock", "PlantSession")
 SENDS = ("HeatCmd", *STATUS_FRAMES)
 
 
@@ -102,7 +112,22 @@ class Controller:
             events=events,
             clock=self.clock,
             periods=dict.fromkeys(STATUS_FRAMES, c.status_period_s),
+            # The plant's cyclic frames through the E2E state machine, at its periods.
+            checked={n: sender_period(codec, n, rig.emulator.step_s) for n in PLANT_CYCLIC},
+            e2e=rig.e2e,
+            speed=speed,
         )
+        # SetPoints only as the rig's [security] says (authenticated, a lab bench, or off).
+        self.privileged = PrivilegedRx(
+            "controller",
+            ("SetPoints",),
+            codec=codec,
+            security=rig.security,
+            latest=self.node.get,
+            arrived=self.node.arrived,
+            wall=self.clock.wall,
+        )
+        log.info("controller: %s", self.privileged.describe())
         self.modes = ControllerModes(
             ModesConfig(
                 period_s=self.T,
@@ -122,6 +147,7 @@ class Controller:
         self.first_control_wall: float | None = None
         self.last: Decision | None = None
         self._last_temps_rx: float | None = None
+        self._last_heat_tx: float | None = None  # monotonic, the last HeatCmd sent
         self._phase_err = 0.0
         self._last_realign = -math.inf
         self._mono0 = self.clock.monotonic()
@@ -193,7 +219,10 @@ class Controller:
             session = Session(
                 bool(int(s["SessionFlags"]) & SESSION_UNDER_CONTROL), float(s["ControlStart"])
             )
-        if (rec := node.get("SetPoints")) is not None:
+        # An override lapses setpoint_lifetime_s (sim) after its last accepted frame.
+        if (rec := self.privileged.get("SetPoints", now)) is not None and (
+            now - node.arrived(rec, now)
+        ) * self.speed <= self.rig.security.setpoint_lifetime_s:
             s = rec.frame.signals
             sp = SetPoints(
                 int(s["Override"]) == Override.OVERRIDE, float(s["dT1_ref"]), float(s["dT2_ref"])
@@ -295,6 +324,7 @@ class Controller:
             t0 = self.modes.t0
             self.node.fault_tick(None if t0 is None else t - t0, t)
         self.node.send("HeatCmd", CtrlState=int(d.state), Tf1_cmd=d.u[0], Tf2_cmd=d.u[1])
+        self._last_heat_tx = self.clock.monotonic()
         if (
             rx is not None
             and inp.temps is not None
@@ -336,8 +366,14 @@ class Controller:
         return out
 
     def final_safe(self) -> None:
-        """On a clean stop, say so on the bus: zero heat, state SAFE."""
+        """On a clean stop, say so on the bus: zero heat, state SAFE.  Half a period after
+        the last HeatCmd at the earliest: the plant refuses a command that follows the
+        previous one much sooner than one period (EARLY, :mod:`hil.protocol.e2e_sm`)."""
         self.modes.stop()
+        if self._last_heat_tx is not None:
+            wait = self._last_heat_tx + 0.5 * self.period - self.clock.monotonic()
+            if wait > 0:
+                self.clock.sleep(wait)
         self.node.send("HeatCmd", CtrlState=int(CtrlState.SAFE), Tf1_cmd=0.0, Tf2_cmd=0.0)
         self._send_status(None)
 
@@ -358,6 +394,8 @@ class Controller:
             "rx_rejected": lst.rejected,
             "rejects": lst.rejects(),
             "last_reject": lst.last_reject,
+            "e2e": node.e2e_summary(),
+            "privileged": self.privileged.summary(),
         }
         if self.faults:
             summary["faults"] = node.fault_summary()
@@ -367,6 +405,9 @@ class Controller:
         failed = apply_realtime(**self.rig.realtime.model_dump())
         for f in failed:
             log.info("real-time setting not applied (running without): %s", f)
+        dropped = self.node.discard_pending()
+        if dropped:
+            log.info("controller: %d frame(s) queued before the loop started dropped", dropped)
         try:
             self.loop.run(self.step, self.stop)
         finally:  # a clean stop or a bug in a cycle: either way the bus hears SAFE last

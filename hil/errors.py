@@ -21,6 +21,9 @@ EXIT_INFEASIBLE = 4
 #: The run ran and failed: diverged, unstable sampled loop, a child died, a safety
 #: property violated, samples lost.
 EXIT_FAILED = 5
+#: The run ran but did not keep real time (skipped cycles, stale-data episodes, watchdog
+#: trips beyond the rig file's ``[validity]`` bounds): its figures are INVALID.
+EXIT_INVALID = 6
 #: Killed by a closed pipe (SIGPIPE), Ctrl-C (SIGINT) or SIGTERM: 128 + the signal.
 EXIT_SIGPIPE = 141
 EXIT_SIGINT = 130
@@ -34,6 +37,7 @@ EXIT_CODES: dict[int, str] = {
     EXIT_CONFIG: "configuration error (a file or an option's value; the message names it)",
     EXIT_INFEASIBLE: "infeasible SMC design (eq. 25), refused",
     EXIT_FAILED: "run failed: diverged, loop unstable, a process died, unsafe, samples lost",
+    EXIT_INVALID: "run INVALID: it did not keep real time, its figures do not count",
     EXIT_SIGINT: "stopped by SIGINT (Ctrl-C)",
     EXIT_SIGPIPE: "stdout closed early (`| head`): the output was cut, nothing else",
     EXIT_SIGTERM: "stopped by SIGTERM",

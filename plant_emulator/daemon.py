@@ -38,13 +38,15 @@ from hil.runtime.inject import FaultyBus
 from hil.runtime.loop import FixedRateLoop, Tick, apply_realtime
 from hil.runtime.node import SESSION_UNDER_CONTROL, Clock, Node, Publisher
 from hil.runtime.process import SimClock, StopFlag, write_json
-from plant_emulator.model.kiln import Plant, PlantState, steady_state_input
+from hil.runtime.secure import PrivilegedRx
+from plant_emulator.model.interface import PlantModel, PlantModelError
+from plant_emulator.model.kiln import PlantState, steady_state_input
 from plant_emulator.safety import Applied, Command, PlantSafety
 from plant_emulator.trace import Trace
 
 log = logging.getLogger("plant_emulator")
 
-RECEIVES = ("HeatCmd", "PlantCommand")
+RECEIVES = ("HeatCmd", "PlantCommand", "PlantCommandAuth")
 SENDS = ("PlantTemps", "PlantStatus", "PlantClock", "PlantSession")
 
 
@@ -74,7 +76,7 @@ class Emulator:
         *,
         scenario: Scenario,
         rig: Rig,
-        plant: Plant,
+        plant: PlantModel,
         bus: can.BusABC,
         codec: Codec,
         telemetry: Publisher | None,
@@ -104,7 +106,22 @@ class Emulator:
             telemetry=telemetry,
             events=events,
             clock=self.clock,
+            # The controller's commands through the E2E state machine, at its rate.
+            checked={"HeatCmd": 1.0 / scenario.design.rate_hz},
+            e2e=rig.e2e,
+            speed=speed,
         )
+        # PlantCommand only as the rig's [security] says (authenticated, a lab bench, or off).
+        self.privileged = PrivilegedRx(
+            "emulator",
+            ("PlantCommand",),
+            codec=codec,
+            security=rig.security,
+            latest=self.node.get,
+            arrived=self.node.arrived,
+            wall=self.clock.wall,
+        )
+        log.info("emulator: %s", self.privileged.describe())
         x0 = (plant.state.x1, plant.state.x2)
         self.safety = PlantSafety(
             hold=steady_state_input(plant.coeffs, *x0),
@@ -112,6 +129,8 @@ class Emulator:
             interlock_dT=em.interlock_dT_K,
             heat_min=em.heat_min_W,
             heat_max=em.heat_max_W,
+            reset_margin=em.interlock_reset_margin_K,
+            reset_live_s=em.interlock_reset_live_s,
         )
         self.sensor = Sensor(
             offset=em.sensor_offset_K,
@@ -136,6 +155,7 @@ class Emulator:
             Trace(trace if isinstance(trace, Path) else None) if trace else None
         )
         self._heat = self._applied  # what the heat sources take in (= _applied unless faults)
+        self._model_error: str | None = None  # why the plant model failed (FAULT)
         self.faults = FaultSchedule(
             f
             for f in scenario.faults
@@ -200,7 +220,7 @@ class Emulator:
                 seq=self._cmd_seq,
             )
         op = PlantCommandCode.NONE
-        rec = node.get("PlantCommand")
+        rec = self.privileged.get("PlantCommand", tick.wake)
         if rec is not None and rec.rx_time != self._last_plantcmd_rx:
             self._last_plantcmd_rx = rec.rx_time
             op = PlantCommandCode(int(rec.frame.signals["Command"]))
@@ -218,7 +238,7 @@ class Emulator:
         st = self._catch_up(idx)
         if op is PlantCommandCode.RESET_WATCHDOG:
             log.info("t=%.3f s: PlantCommand reset_watchdog received", t)
-        a = self.safety.update(t, cmd, (st.x1, st.x2), op)
+        a = self.safety.update(t, cmd, (st.x1, st.x2), op, failed=self._model_error)
         self._report(t, a)
         self._applied = u = a.u
         tf = self._fault_tick(t) if self.faults else None
@@ -235,7 +255,17 @@ class Emulator:
             log.info("emulator ready: broadcasting on %s", self.bus.channel_info)
         self._last_index = idx + 1
         h = self._heat = self._fault_heat(tf, u) if self.faults else u
-        self.plant.step(self.step_s, h[0], h[1], t=t)
+        self._step_plant(self.step_s, h, t)
+
+    def _step_plant(self, dt: float, h: tuple[float, float], t: float) -> None:
+        """Integrate [t, t + dt) with the heat h; a model that fails says so once, and
+        the next tick puts the plant in FAULT (heat off, sensors FAILED, latched)."""
+        try:
+            self.plant.step(dt, h[0], h[1], t=t)
+        except PlantModelError as exc:
+            self._model_error = str(exc)
+            log.error("t=%.3f s: the plant model failed: %s: heat off, PlantMode FAULT", t, exc)
+            self.node.emit("plant_model_failed", t, error=str(exc))
 
     def _report(self, t: float, a: Applied) -> None:
         """Log and emit the tick's mode changes and a clamp to the rating."""
@@ -269,6 +299,9 @@ class Emulator:
                     "watchdog armed, local hold released",
                     t,
                 )
+        if a.refused is not None:
+            log.warning("t=%.3f s: interlock reset refused, heat stays off: %s", t, a.refused)
+            node.emit("interlock_reset_refused", t, reason=a.refused)
         if a.clamped and s.cmd_clamped in (1, 100, 10000):
             lo, hi = s.heat_min, s.heat_max
             log.warning(
@@ -285,7 +318,11 @@ class Emulator:
 
     def _measure(self, st: PlantState, tf: float | None) -> tuple[float, float, SensorStatus]:
         """The sensors' readings of x(t), clamped into the DBC's range and flagged
-        OUT_OF_RANGE when outside it (or not finite)."""
+        OUT_OF_RANGE when outside it (or not finite); FAILED, at the last good values,
+        once the plant model has failed."""
+        if self._model_error is not None:
+            lo, hi = self.t_range
+            return min(max(st.x1, lo), hi), min(max(st.x2, lo), hi), SensorStatus.FAILED
         m1, m2 = self.sensor.read(st.x1, 0), self.sensor.read(st.x2, 1)
         if self.faults:
             m1, m2 = self.sensor_faults.apply(tf, 0, m1), self.sensor_faults.apply(tf, 1, m2)
@@ -354,7 +391,7 @@ class Emulator:
         acts from then on, not retroactively over the missed interval."""
         missed = idx - self._last_index
         if missed > 0:
-            self.plant.step(missed * self.step_s, *self._heat, t=self._last_index * self.step_s)
+            self._step_plant(missed * self.step_s, self._heat, self._last_index * self.step_s)
             self._last_index = idx
         return self.plant.state
 
@@ -369,6 +406,7 @@ class Emulator:
             "mode": s.mode.name,
             "watchdog_trips": s.trips,
             "interlocks": s.interlocks,
+            "interlock_resets_refused": s.resets_refused,
             "dT1": st.x1,
             "dT2": st.x2,
             "Tf1": st.w1,
@@ -382,9 +420,13 @@ class Emulator:
             "lateness_max_s": lat[2],
             **self.counters(),
             "last_reject": self.node.listener.last_reject,
+            "e2e": self.node.e2e_summary(),
+            "privileged": self.privileged.summary(),
         }
         if self.faults:
             summary["faults"] = self.node.fault_summary()
+        if self._model_error is not None:
+            summary["model_error"] = self._model_error
         return summary
 
     def run(self) -> dict[str, object]:
@@ -418,9 +460,9 @@ def main_emulator(
     stop: StopFlag | None = None,
     events: EventLog | None = None,
 ) -> int:
-    from hil.analysis import build
+    from plant_emulator.fmu.load import close, true_plant
 
-    plant = build.true_plant(scenario)
+    plant = true_plant(scenario)  # the built-in model, or the scenario's plant FMU
     emu = Emulator(
         scenario=scenario,
         rig=rig,
@@ -443,6 +485,7 @@ def main_emulator(
     finally:
         if emu.trace is not None:
             emu.trace.close()
+        close(plant)
     return emu.stop.exit_code
 
 

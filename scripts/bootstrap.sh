@@ -10,6 +10,8 @@ missing=()
 for p in "${DEB_PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")
 done
+# gcc builds the embedded C controller (hil embedded build): build-essential only if missing
+command -v gcc >/dev/null || command -v cc >/dev/null || missing+=(build-essential)
 if ((${#missing[@]})); then
     if [[ $(id -u) -eq 0 ]]; then
         echo "bootstrap: installing Debian packages: ${missing[*]}"
@@ -43,5 +45,8 @@ if [[ ! -f $stamp || pyproject.toml -nt $stamp ]]; then
     .venv/bin/python -m pip install -q -e ".[test]"
     touch "$stamp"
 fi
+# The embedded C controller, built into the user cache (a no-op when it is up to date).
+.venv/bin/hil embedded build >/dev/null ||
+    echo "bootstrap: the embedded controller is not built (run hil embedded build)" >&2
 # Rerun's CLI asks about analytics on first use; never let it phone home here.
 .venv/bin/rerun analytics disable >/dev/null 2>&1 || true

@@ -57,3 +57,26 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 def pytest_configure(config: pytest.Config) -> None:
     config.pluginmanager.register(Shards(), "kiln-hil-shards")
+
+
+_exit_status = 0
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    global _exit_status
+    _exit_status = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """After a pythonfmu FMU ran in this process, end it without Python's finalization,
+    as ``hil`` itself does (:func:`hil.cli.entry`): pythonfmu 0.7 leaves the heap in a
+    state finalization can abort on, which would turn a passing run into SIGABRT."""
+    import sys
+
+    fmu = sys.modules.get("plant_emulator.fmu.load")
+    if fmu is not None and fmu.python_fmu_loaded():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_exit_status)

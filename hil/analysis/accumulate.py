@@ -206,74 +206,112 @@ class Accumulators:
         """The metrics of every variant; ``length`` samples were recorded of each (the
         ``stopped`` ones ended early, their values frozen then)."""
         f = {k: np.where(stopped, self.frozen[k], a) for k, a in self.v.items()}
-        tt, q1, q2, step, n_var = self.tl.tt, self.tl.q1, self.tl.q2, self.tl.step, self.n_var
-        lens = length
-        idx = np.maximum(lens - 1, 0)
-        empty = lens == 0
-        # divergence(): per channel nonfinite / beyond the limit (those stopped the loop),
-        # or a final error larger than the largest reference move
-        pt1 = np.maximum.accumulate(q1) - np.minimum.accumulate(q1)
-        pt2 = np.maximum.accumulate(q2) - np.minimum.accumulate(q2)
-        err1 = np.abs(f["x1"] - q1[idx])
-        err2 = np.abs(f["x2"] - q2[idx])
-        beyond = (
-            f["nonfinite"]
-            | (np.abs(f["x1"]) > DIVERGENCE_LIMIT_K)
-            | (np.abs(f["x2"]) > DIVERGENCE_LIMIT_K)
-        )
-        diverged = (
-            beyond
-            | (err1 > np.maximum(DIVERGENCE_MIN_ERROR_K, pt1[idx]))
-            | (err2 > np.maximum(DIVERGENCE_MIN_ERROR_K, pt2[idx]))
-            | empty
-        )
+        return finish(self.tl, f, length)
 
-        # the step each variant's (possibly truncated) reference trace shows
-        nostep = np.zeros(n_var, bool) if step is not None else np.ones(n_var, bool)
-        inexact = np.zeros(n_var, bool)
-        if step is not None:
-            for ln in np.unique(lens[lens < tt.size]):
-                s_l = find_step(tt[:ln], q1[:ln]) if ln > 0 else None
-                sel = lens == ln
-                if s_l is None:
-                    nostep[sel] = True
-                elif s_l != step:
-                    inexact[sel] = True
-        finite = ~f["nonfinite"]
-        timed = finite & ~nostep & ~empty
-        m: dict[str, NDArray[Any]] = {}
-        miss: dict[str, Bools] = {}
-        rise = f["t90"] - f["t10"]
-        m["dT1_rise_time_s"] = rise
-        miss["dT1_rise_time_s"] = ~timed | ~f["f10"] | ~f["f90"]
-        m["dT1_overshoot_K"] = np.maximum(0.0, f["ovs"])
-        miss["dT1_overshoot_K"] = ~timed
-        lo = f["last_out"]
-        t0 = step.t if step is not None else 0.0
-        settle = np.where(lo < 0, 0.0, tt[np.minimum(lo + 1, tt.size - 1)] - t0)
-        m["dT1_settling_time_s"] = settle
-        miss["dT1_settling_time_s"] = ~timed | ((lo >= 0) & (lo == lens - 1))
-        dev = np.where(nostep, np.fmax(f["dev_before"], f["dev_after"]), f["dev_after"])
-        m["dT2_max_dev_K"] = np.where(finite, dev, np.inf)
-        m["dT1_final_error_K"] = err1
-        m["dT2_final_error_K"] = err2
-        m["Tf1_peak_W"] = f["peak1"]
-        m["Tf2_peak_W"] = f["peak2"]
-        m["Tf1_final_W"] = f["w1"]
-        m["Tf2_final_W"] = f["w2"]
-        m["diverged"] = diverged
-        for k in METRIC_KEYS:
-            miss.setdefault(k, np.zeros(n_var, bool))
-            if k != "diverged":
-                miss[k] = miss[k] | empty
-        cnt = np.maximum(lens, 1)
-        extras = {
-            "k1_mean": f["ksum1"] / cnt,
-            "k2_mean": f["ksum2"] / cnt,
-            "k2_max": f["kmax2"],
-            "u_tv_MW": f["tv"] / 1e6,
-            # NaN when the variant stopped before the late window
-            "e1_late_pp_K": np.where(np.isfinite(f["emax1"]), f["emax1"] - f["emin1"], np.nan),
-            "e2_late_pp_K": np.where(np.isfinite(f["emax2"]), f["emax2"] - f["emin2"], np.nan),
-        }
-        return BatchMetrics(metrics=m, missing=miss, extras=extras, inexact=inexact)
+
+#: The accumulators' names, as :class:`Accumulators` keeps them and :func:`finish` reads.
+ACC_KEYS = (
+    "t10",
+    "t90",
+    "f10",
+    "f90",
+    "z10",
+    "z90",
+    "ovs",
+    "last_out",
+    "dev_before",
+    "dev_after",
+    "nonfinite",
+    "peak1",
+    "peak2",
+    "x1",
+    "x2",
+    "w1",
+    "w2",
+    "ksum1",
+    "ksum2",
+    "kmax2",
+    "tv",
+    "emax1",
+    "emin1",
+    "emax2",
+    "emin2",
+)
+
+
+def finish(tl: Timeline, f: dict[str, NDArray[Any]], length: NDArray[np.int64]) -> BatchMetrics:
+    """The metrics of every variant from its final accumulators ``f`` (:data:`ACC_KEYS`,
+    as :class:`Accumulators` or the compiled loop leave them); ``length`` samples were
+    recorded of each."""
+    tt, q1, q2, step = tl.tt, tl.q1, tl.q2, tl.step
+    n_var = int(length.shape[0])
+    lens = length
+    idx = np.maximum(lens - 1, 0)
+    empty = lens == 0
+    # divergence(): per channel nonfinite / beyond the limit (those stopped the loop),
+    # or a final error larger than the largest reference move
+    pt1 = np.maximum.accumulate(q1) - np.minimum.accumulate(q1)
+    pt2 = np.maximum.accumulate(q2) - np.minimum.accumulate(q2)
+    err1 = np.abs(f["x1"] - q1[idx])
+    err2 = np.abs(f["x2"] - q2[idx])
+    beyond = (
+        f["nonfinite"]
+        | (np.abs(f["x1"]) > DIVERGENCE_LIMIT_K)
+        | (np.abs(f["x2"]) > DIVERGENCE_LIMIT_K)
+    )
+    diverged = (
+        beyond
+        | (err1 > np.maximum(DIVERGENCE_MIN_ERROR_K, pt1[idx]))
+        | (err2 > np.maximum(DIVERGENCE_MIN_ERROR_K, pt2[idx]))
+        | empty
+    )
+
+    # the step each variant's (possibly truncated) reference trace shows
+    nostep = np.zeros(n_var, bool) if step is not None else np.ones(n_var, bool)
+    inexact = np.zeros(n_var, bool)
+    if step is not None:
+        for ln in np.unique(lens[lens < tt.size]):
+            s_l = find_step(tt[:ln], q1[:ln]) if ln > 0 else None
+            sel = lens == ln
+            if s_l is None:
+                nostep[sel] = True
+            elif s_l != step:
+                inexact[sel] = True
+    finite = ~f["nonfinite"]
+    timed = finite & ~nostep & ~empty
+    m: dict[str, NDArray[Any]] = {}
+    miss: dict[str, Bools] = {}
+    rise = f["t90"] - f["t10"]
+    m["dT1_rise_time_s"] = rise
+    miss["dT1_rise_time_s"] = ~timed | ~f["f10"] | ~f["f90"]
+    m["dT1_overshoot_K"] = np.maximum(0.0, f["ovs"])
+    miss["dT1_overshoot_K"] = ~timed
+    lo = f["last_out"]
+    t0 = step.t if step is not None else 0.0
+    settle = np.where(lo < 0, 0.0, tt[np.minimum(lo + 1, tt.size - 1)] - t0)
+    m["dT1_settling_time_s"] = settle
+    miss["dT1_settling_time_s"] = ~timed | ((lo >= 0) & (lo == lens - 1))
+    dev = np.where(nostep, np.fmax(f["dev_before"], f["dev_after"]), f["dev_after"])
+    m["dT2_max_dev_K"] = np.where(finite, dev, np.inf)
+    m["dT1_final_error_K"] = err1
+    m["dT2_final_error_K"] = err2
+    m["Tf1_peak_W"] = f["peak1"]
+    m["Tf2_peak_W"] = f["peak2"]
+    m["Tf1_final_W"] = f["w1"]
+    m["Tf2_final_W"] = f["w2"]
+    m["diverged"] = diverged
+    for k in METRIC_KEYS:
+        miss.setdefault(k, np.zeros(n_var, bool))
+        if k != "diverged":
+            miss[k] = miss[k] | empty
+    cnt = np.maximum(lens, 1)
+    extras = {
+        "k1_mean": f["ksum1"] / cnt,
+        "k2_mean": f["ksum2"] / cnt,
+        "k2_max": f["kmax2"],
+        "u_tv_MW": f["tv"] / 1e6,
+        # NaN when the variant stopped before the late window
+        "e1_late_pp_K": np.where(np.isfinite(f["emax1"]), f["emax1"] - f["emin1"], np.nan),
+        "e2_late_pp_K": np.where(np.isfinite(f["emax2"]), f["emax2"] - f["emin2"], np.nan),
+    }
+    return BatchMetrics(metrics=m, missing=miss, extras=extras, inexact=inexact)

@@ -4,7 +4,9 @@ The loop of :func:`hil.analysis.simulation.simulate` (zero-order hold at ``rate_
 ``safe_command``, ``delay_samples``, stop at ±DIVERGENCE_LIMIT_K or when the law
 fails), with :class:`plant_emulator.model.batch.BatchPlant` and
 :class:`controller.law.batch.BatchSMC` in place of the scalar plant and law.  The
-metrics are accumulated as it runs (:mod:`hil.analysis.accumulate`).  Pure: no I/O.
+metrics are accumulated as it runs (:mod:`hil.analysis.accumulate`).  Each variant may
+have its own heat limits, transport delay and sensor noise (:mod:`hil.analysis.noise`:
+the law reads the noisy temperatures, the metrics the true ones).  Pure: no I/O.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from controller.law.batch import BatchOutput, BatchSMC, safe_command_batch
 from hil.analysis import build
 from hil.analysis.accumulate import Accumulators, Bools, Timeline
 from hil.analysis.metrics import DIVERGENCE_LIMIT_K, METRIC_KEYS
+from hil.analysis.noise import normal_pairs, stream_keys
 from hil.analysis.simulation import check_design
 from hil.analysis.variants import variant_kiln
 from hil.config.schema import Scenario
@@ -93,6 +96,8 @@ def run_batch(
     cmin: Arr | None = None,
     cmax: Arr | None = None,
     progress: Callable[[int, int], None] | None = None,
+    ids: NDArray[np.int64] | None = None,
+    seed: int = 0,
 ) -> BatchRun:
     """The closed loop of :func:`hil.analysis.simulation.simulate` for every variant at once.
 
@@ -100,6 +105,8 @@ def run_batch(
     N values.  The design is the scenario's; ``cmin``/``cmax`` arrays (optional) give
     each variant its own design range instead (a study across designs: no eq. 25
     check is made then).  Raises InfeasibleDesign unless ``force`` as simulate.
+    ``ids`` are the variants' indices in the whole sweep and ``seed`` its seed: the
+    sensor noise of a variant depends on them only (default: 0..N-1).
     """
     if not force and cmin is None and cmax is None:
         check_design(sc)
@@ -108,15 +115,25 @@ def run_batch(
     bsmc = BatchSMC(smc, cmin=cmin, cmax=cmax)
     kilns = [variant_kiln(sc, params, i) for i in range(n_var)]
     taus = list(zip(params["tau_a1"].tolist(), params["tau_a2"].tolist(), strict=True))
+    act = build.actuator_params(sc)
+    pmax = (np.asarray(params["p_max1"], float), np.asarray(params["p_max2"], float))
+    own_pmax = bool(np.isfinite(pmax[0]).any() or np.isfinite(pmax[1]).any())
+    delay = np.asarray(params["delay"], float)
+    own_delay = bool(np.any(delay != act.delay))
     plant = BatchPlant(
         kilns,
         params["c"].tolist(),
         taus,
-        build.actuator_params(sc),
+        act,
         sc.initial.dT1,
         sc.initial.dT2,
         max_step=max_step,
+        p_max=pmax if own_pmax else None,
+        delay=delay if own_delay else None,
     )
+    sigma = np.asarray(params["noise"], float)
+    noisy = bool(np.any(sigma != 0.0))
+    keys = stream_keys(seed, np.arange(n_var) if ids is None else ids) if noisy else None
     tl = Timeline.of(sc)
     n, T = tl.n, tl.T
     limit = sc.design.command_limit_W
@@ -137,7 +154,11 @@ def run_batch(
             t = tl.t[i]
             (r1, r1d), (r2, r2d) = tl.ref[i]
             x1, x2, w1, w2 = plant.x1, plant.x2, plant.w1, plant.w2
-            out = bsmc.step(x1, x2, r1, r2, r1d, r2d, full=record)
+            if keys is not None:
+                n1, n2 = normal_pairs(keys, i)
+                out = bsmc.step(x1 + sigma * n1, x2 + sigma * n2, r1, r2, r1d, r2d, full=record)
+            else:
+                out = bsmc.step(x1, x2, r1, r2, r1d, r2d, full=record)
             if out.fail.any():
                 dead = alive & out.fail  # stops before recording sample i
                 if dead.any():

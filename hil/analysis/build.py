@@ -63,7 +63,15 @@ def actuator_params(sc: Scenario) -> ActuatorParams:
 
 
 def true_plant(sc: Scenario, *, max_step: float = 0.01) -> Plant:
-    """The plant as it really is (c_real), resting at the scenario's initial state."""
+    """The plant as it really is (c_real), resting at the scenario's initial state.
+
+    Refused for a scenario whose plant is an FMU: loading one is I/O, done by
+    :func:`plant_emulator.fmu.load.true_plant`, never silently replaced by this model."""
+    if sc.plant.fmu is not None:
+        raise ConfigError(
+            f"scenario {sc.name!r}: the plant is the FMU {sc.plant.fmu} (key 'plant.fmu'); "
+            "this command steps the built-in model only"
+        )
     return Plant.at_steady_state(
         kiln_params(sc),
         sc.plant.c_real,

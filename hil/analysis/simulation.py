@@ -19,7 +19,7 @@ from hil.analysis import build
 from hil.analysis.metrics import DIVERGENCE_LIMIT_K, compute_metrics, divergence
 from hil.config.schema import Scenario
 from hil.errors import InfeasibleDesign
-from plant_emulator.model.kiln import Plant
+from plant_emulator.model.interface import PlantModel, PlantModelError
 
 TRACES = (
     "t",
@@ -76,17 +76,21 @@ def simulate(
     force: bool = False,
     sigma_override: float | None = None,
     max_step: float = 0.01,
-    true_plant: Plant | None = None,
+    true_plant: PlantModel | None = None,
 ) -> SimResult:
     """Run the scenario's closed loop; raises InfeasibleDesign unless ``force``.
 
     ``true_plant`` replaces the scenario's true plant (the design stays the
-    scenario's): ``hil sweep`` checks its variants against this.
+    scenario's): ``hil sweep`` checks its variants against this, ``hil simulate``
+    a plant FMU (:class:`plant_emulator.fmu.load.FmuPlant`).  A plant that fails
+    to step ends the run (``why`` says so), with the traces up to it.
     """
     if not force:
         check_design(sc)
     smc = build.design(sc, sigma_override=sigma_override)
-    plant = true_plant if true_plant is not None else build.true_plant(sc, max_step=max_step)
+    plant: PlantModel = (
+        true_plant if true_plant is not None else build.true_plant(sc, max_step=max_step)
+    )
     refs = build.References.of(sc)
     T = 1.0 / sc.design.rate_hz
     n = round(sc.duration_s * sc.design.rate_hz)
@@ -148,7 +152,11 @@ def simulate(
         if sc.delay_samples:
             pending.append((u1, u2))
             u1, u2 = pending.popleft()
-        plant.step(T, u1, u2, t=t)
+        try:
+            plant.step(T, u1, u2, t=t)
+        except PlantModelError as exc:
+            why = f"the plant model failed: {exc}"
+            break
 
     traces = {k: np.asarray(v, dtype=float) for k, v in rec.items()}
     metrics = compute_metrics(

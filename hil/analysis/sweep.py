@@ -1,8 +1,12 @@
 """Monte-Carlo sweeps of the offline closed loop over plant variants, and their summary.
 
 N true plants (:mod:`hil.analysis.variants`) are driven by the scenario's one design in
-one batched run (:func:`hil.analysis.batch.run_batch`); a variant the batch cannot
-account exactly is re-run with the scalar loop.  :func:`summary` is the ``--json``
+batched runs of blocks of variants (:func:`run_block`: the numpy loop of
+:func:`hil.analysis.batch.run_batch` or the compiled one of
+:mod:`hil.analysis.compiled`); a variant the batch cannot account exactly is re-run
+with the scalar loop.  Every variant's result depends on its parameters, its index
+and the seed only, so any split into blocks (one process, or tasks on a cluster:
+:mod:`hil.studies.distributed`) gives the same sweep.  :func:`summary` is the ``--json``
 contract of ``hil sweep``: the distribution of every metric, the diverged fraction and
 the worst variants.  Pure: no I/O (the CLI is :mod:`hil.cli.sweep`).
 """
@@ -19,7 +23,7 @@ from numpy.typing import NDArray
 from hil.analysis.accumulate import EXTRA_KEYS, Bools
 from hil.analysis.batch import BatchRun, run_batch
 from hil.analysis.metrics import METRIC_KEYS
-from hil.analysis.simulation import simulate
+from hil.analysis.simulation import check_design, simulate
 from hil.analysis.variants import (
     PARAMS,
     VaryRange,
@@ -36,6 +40,11 @@ from hil.errors import ConfigError
 Arr = NDArray[np.float64]
 #: One variant as a flat row (parameters, metrics, extras): a line of sweep.csv.
 Row = dict[str, float | bool | None]
+#: The engines of the batched loop (``--engine``).
+ENGINES = ("numpy", "compiled")
+#: Variants per block of a local sweep: bounds the numpy path's working set (a few
+#: hundred temporaries of this length) whatever N is.
+BLOCK = 10_000
 #: The metrics ``--by`` may rank the worst variants by.
 RANKABLE = tuple(k for k in (*METRIC_KEYS, *EXTRA_KEYS) if k != "diverged")
 
@@ -50,6 +59,7 @@ class Sweep:
     run: BatchRun
     vary: dict[str, VaryRange] = field(default_factory=dict)
     rerun: list[int] = field(default_factory=list)  # variants redone with the scalar loop
+    inexact_kept: int = 0  # noisy variants stopped inside a ramp: batched metrics kept
 
     @property
     def n(self) -> int:
@@ -69,18 +79,78 @@ class Sweep:
         return out
 
 
-def run_sweep(
+def check_engine(engine: str) -> None:
+    """Raise ConfigError unless ``engine`` is one of :data:`ENGINES`."""
+    if engine not in ENGINES:
+        raise ConfigError(f"--engine: unknown engine '{engine}' (known: {', '.join(ENGINES)})")
+
+
+def run_block(
     sc: Scenario,
     params: Mapping[str, Arr],
     *,
+    start: int = 0,
+    seed: int = 0,
+    engine: str = "numpy",
     force: bool = False,
-    vary: Mapping[str, VaryRange] | None = None,
     progress: Callable[[int, int], None] | None = None,
-) -> Sweep:
-    """:func:`run_batch` over ``params``, with scalar re-runs where it cannot be exact."""
+    design: Mapping[str, Arr] | None = None,
+) -> BatchRun:
+    """The batched loop over one block of variants, the first being variant ``start`` of
+    the sweep (its index keys the sensor noise).  ``design`` (``cmin``, ``cmax``
+    arrays) gives each variant its own design range.  What a cluster task runs."""
+    check_engine(engine)
     params = {k: np.asarray(params[k], dtype=float) for k in PARAMS}
-    run = run_batch(sc, params, force=force, progress=progress)
-    redo = [int(i) for i in np.flatnonzero(run.inexact)]
+    ids = np.arange(start, start + len(params["c"]), dtype=np.int64)
+    cmin = None if design is None else np.asarray(design["cmin"], float)
+    cmax = None if design is None else np.asarray(design["cmax"], float)
+    kw: dict[str, Any] = dict(force=force, progress=progress, ids=ids, seed=seed)
+    if engine == "compiled":
+        from hil.analysis.compiled import run_compiled
+
+        return run_compiled(sc, params, cmin=cmin, cmax=cmax, **kw)
+    return run_batch(sc, params, cmin=cmin, cmax=cmax, **kw)
+
+
+def concat_runs(runs: list[BatchRun]) -> BatchRun:
+    """The blocks' results, in order, as one run (no traces)."""
+    if len(runs) == 1:
+        return runs[0]
+
+    def cat(get: Callable[[BatchRun], dict[str, NDArray[Any]]]) -> dict[str, NDArray[Any]]:
+        return {k: np.concatenate([get(r)[k] for r in runs]) for k in get(runs[0])}
+
+    return BatchRun(
+        metrics=cat(lambda r: r.metrics),
+        missing=cat(lambda r: r.missing),
+        extras=cat(lambda r: r.extras),
+        feasible=np.concatenate([r.feasible for r in runs]),
+        length=np.concatenate([r.length for r in runs]),
+        inexact=np.concatenate([r.inexact for r in runs]),
+    )
+
+
+def blocks(n: int, size: int) -> list[tuple[int, int]]:
+    """[start, stop) of consecutive blocks of at most ``size`` variants."""
+    if size < 1:
+        raise ConfigError(f"--block: need at least 1 variant per block, got {size}")
+    return [(a, min(n, a + size)) for a in range(0, n, size)]
+
+
+def finish_sweep(
+    sc: Scenario,
+    params: Mapping[str, Arr],
+    run: BatchRun,
+    *,
+    vary: Mapping[str, VaryRange] | None = None,
+    own_design: bool = False,
+) -> Sweep:
+    """The sweep of ``run``: the variants it could not account exactly re-run with the
+    scalar loop (not those with sensor noise, nor with their own design: the scalar
+    loop has neither; their batched metrics stay and ``inexact_kept`` counts them)."""
+    params = {k: np.asarray(params[k], dtype=float) for k in PARAMS}
+    noisy = (params["noise"] != 0.0) | own_design
+    redo = [int(i) for i in np.flatnonzero(run.inexact & ~noisy)]
     for i in redo:
         res = simulate(sc, force=True, true_plant=variant_plant(sc, params, i))
         for k in METRIC_KEYS:
@@ -94,7 +164,52 @@ def run_sweep(
         run=run,
         vary=dict(vary or {}),
         rerun=redo,
+        inexact_kept=int(np.sum(run.inexact & noisy)),
     )
+
+
+def _block_progress(
+    progress: Callable[[int, int], None], a: int, b: int, n: int
+) -> Callable[[int, int], None]:
+    """The progress of block [a, b) as progress over all n variants."""
+
+    def tick(done: int, total: int) -> None:
+        progress(a + round((b - a) * done / max(total, 1)), n)
+
+    return tick
+
+
+def run_sweep(
+    sc: Scenario,
+    params: Mapping[str, Arr],
+    *,
+    force: bool = False,
+    vary: Mapping[str, VaryRange] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    engine: str = "numpy",
+    seed: int = 0,
+    block: int = BLOCK,
+    design: Mapping[str, Arr] | None = None,
+) -> Sweep:
+    """The sweep in this process, in blocks of ``block`` variants, with scalar re-runs
+    where the batch cannot be exact.  ``design`` (``cmin``, ``cmax`` arrays): each
+    variant its own design range (no eq. 25 check then)."""
+    check_engine(engine)
+    params = {k: np.asarray(params[k], dtype=float) for k in PARAMS}
+    n = len(params["c"])
+    if not force and design is None:
+        check_design(sc)
+    runs = []
+    for a, b in blocks(n, block):
+        sub = {k: v[a:b] for k, v in params.items()}
+        tick = None if progress is None else _block_progress(progress, a, b, n)
+        own = None if design is None else {k: np.asarray(v, float)[a:b] for k, v in design.items()}
+        runs.append(
+            run_block(
+                sc, sub, start=a, seed=seed, engine=engine, force=True, progress=tick, design=own
+            )
+        )
+    return finish_sweep(sc, params, concat_runs(runs), vary=vary, own_design=design is not None)
 
 
 @dataclass(frozen=True)
@@ -108,14 +223,20 @@ class Plan:
 
 
 def plan(
-    sc: Scenario, specs: list[str] | None, samples: int, *, seed: int = 0, grid: bool = False
+    sc: Scenario,
+    specs: list[str] | None,
+    samples: int,
+    *,
+    seed: int = 0,
+    grid: bool = False,
+    sample: str = "uniform",
 ) -> Plan:
     """``samples`` variants drawn over the ``--vary`` items ``specs`` (see
-    :func:`hil.analysis.variants.default_specs`)."""
+    :func:`hil.analysis.variants.default_specs`) by ``sample`` (uniform, lhs, sobol)."""
     vary = parse_vary(default_specs(sc, specs), nominal(sc))
     return Plan(
         vary=vary,
-        params=draw_variants(sc, vary, samples, seed=seed, grid=grid),
+        params=draw_variants(sc, vary, samples, seed=seed, grid=grid, sample=sample),
         warnings=structure_warnings(sc, vary),
     )
 
@@ -184,4 +305,5 @@ def summary(sw: Sweep, *, by: str = "dT2_max_dev_K", count: int = 5) -> dict[str
         "worst_by": by,
         "worst": worst(sw, by=by, count=count),
         "scalar_reruns": len(sw.rerun),
+        "inexact_kept": sw.inexact_kept,
     }

@@ -1,9 +1,11 @@
 """The plant variants of a sweep: which parameters vary, over what, and the N draws.
 
-A variant is one true plant (its c_real, Table-1 geometry and actuator lags); the
+A variant is one true plant (its c_real, Table-1 geometry, actuator lags, heat
+limits and transport delay) and the noise of the sensors the controller reads; the
 design stays the scenario's.  ``--vary`` items name a range per parameter; the draws
-are uniform (or an even grid) in a fixed parameter order, so a seed always gives the
-same variants.  Pure: no I/O.
+are uniform, Latin hypercube or Sobol (``scipy.stats.qmc``), or an even grid, in a
+fixed parameter order, so a seed always gives the same variants.  All N are drawn
+before a sweep runs, so splitting them into blocks changes no variant.  Pure: no I/O.
 """
 
 from __future__ import annotations
@@ -23,11 +25,32 @@ from plant_emulator.model.kiln import KilnParams, Plant
 
 Arr = NDArray[np.float64]
 
-#: The plant parameters a sweep can vary: c is the true plant's c_real, the others Table 1
-#: and the actuator lags.
-PARAMS = ("c", "V1", "V2", "S1", "S2", "S12", "Rw", "d0", "tau_a1", "tau_a2")
-#: What the structured bound still covers: c, and the actuator lags (outside the kiln model).
-STRUCTURED_SAFE = ("c", "tau_a1", "tau_a2")
+#: The parameters a sweep can vary: c is the true plant's c_real, then Table 1, the
+#: actuator lags (s), the upper heat limits of the two sources (W; inf: unlimited), the
+#: transport delay (s) and the standard deviation of the sensor noise the controller
+#: reads (K; the plant and the metrics keep the true temperatures).
+PARAMS = (
+    "c",
+    "V1",
+    "V2",
+    "S1",
+    "S2",
+    "S12",
+    "Rw",
+    "d0",
+    "tau_a1",
+    "tau_a2",
+    "p_max1",
+    "p_max2",
+    "delay",
+    "noise",
+)
+#: What the structured bound still covers: c, and what lies outside the kiln model.
+STRUCTURED_SAFE = ("c", "tau_a1", "tau_a2", "p_max1", "p_max2", "delay", "noise")
+#: The parameters whose range may start at 0.
+MAY_BE_ZERO = ("S12", "delay", "noise")
+#: How ``--sample`` draws the variants.
+SAMPLERS = ("uniform", "lhs", "sobol")
 
 _RANGE = re.compile(r"^\s*([-+0-9.eE]+)\s*:\s*([-+0-9.eE]+)\s*$")
 _PCT = re.compile(r"^\s*(?:±|\+-|\+/-)?\s*([0-9.eE+]+)\s*%\s*$")
@@ -47,6 +70,10 @@ def nominal(sc: Scenario) -> dict[str, float]:
         "d0": g.d0,
         "tau_a1": p.tau_a[0],
         "tau_a2": p.tau_a[1],
+        "p_max1": math.inf if p.p_max[0] is None else p.p_max[0],
+        "p_max2": math.inf if p.p_max[1] is None else p.p_max[1],
+        "delay": p.transport_delay_s,
+        "noise": 0.0,
     }
 
 
@@ -75,7 +102,7 @@ def parse_vary(specs: str | list[str] | None, base: Mapping[str, float]) -> dict
 
     ``NAME=LO:HI`` is an absolute range, ``NAME=±P%`` (also ``+-P%`` or ``P%``) is
     the nominal value ± P percent (0 <= P < 100).  Every name of :data:`PARAMS` takes
-    either form; values must stay positive (S12 may be 0).
+    either form; values must stay positive (S12, delay and noise may be 0).
     """
     if specs is None:
         return {}
@@ -101,7 +128,7 @@ def parse_vary(specs: str | list[str] | None, base: Mapping[str, float]) -> dict
             raise ConfigError(f"{where}: bounds must be finite")
         if lo > hi:
             raise ConfigError(f"{where}: lower bound {lo:g} above upper bound {hi:g}")
-        if lo < 0.0 or (lo == 0.0 and name != "S12"):
+        if lo < 0.0 or (lo == 0.0 and name not in MAY_BE_ZERO):
             raise ConfigError(f"{where}: {name} must stay positive (range starts at {lo:g})")
         out[name] = VaryRange(name=name, lo=lo, hi=hi, spec=item)
     return out
@@ -117,6 +144,8 @@ def _bounds(where: str, name: str, val: str, base: Mapping[str, float]) -> tuple
             pct = float(mp.group(1))
             if not 0.0 <= pct < 100.0:
                 raise ConfigError(f"{where}: percentage must be in [0, 100), got {pct:g}")
+            if not math.isfinite(base[name]):
+                raise ConfigError(f"{where}: {name} is unlimited in the scenario; give LO:HI")
             return base[name] * (1 - pct / 100.0), base[name] * (1 + pct / 100.0)
     except ValueError as exc:
         if isinstance(exc, ConfigError):
@@ -138,23 +167,58 @@ def structure_warnings(sc: Scenario, vary: Mapping[str, VaryRange]) -> list[str]
 
 
 def draw_variants(
-    sc: Scenario, vary: Mapping[str, VaryRange], n: int, *, seed: int = 0, grid: bool = False
+    sc: Scenario,
+    vary: Mapping[str, VaryRange],
+    n: int,
+    *,
+    seed: int = 0,
+    grid: bool = False,
+    sample: str = "uniform",
 ) -> dict[str, Arr]:
-    """N parameter sets: uniform draws over each range (``grid``: evenly spaced, lo to hi)."""
+    """N parameter sets over the ranges: ``sample`` uniform (independent draws), lhs
+    (Latin hypercube) or sobol (scrambled Sobol points) over the varied parameters in
+    :data:`PARAMS` order; ``grid``: evenly spaced, lo to hi, every parameter together."""
     if n < 1:
         raise ConfigError(f"--samples: need at least 1, got {n}")
-    rng = np.random.default_rng(seed)
+    if sample not in SAMPLERS:
+        raise ConfigError(f"--sample: unknown sampler '{sample}' (known: {', '.join(SAMPLERS)})")
     base = nominal(sc)
+    names = [k for k in PARAMS if k in vary]  # fixed order: the same seed, the same variants
+    unit: Arr | None = None
+    if names and not grid and sample != "uniform":
+        unit = _qmc(sample, len(names), n, seed)
+    rng = np.random.default_rng(seed)
     out: dict[str, Arr] = {}
-    for name in PARAMS:  # fixed order: the same seed gives the same variants
+    for name in PARAMS:
         r = vary.get(name)
         if r is None:
             out[name] = np.full(n, float(base[name]))
         elif grid:
             out[name] = np.linspace(r.lo, r.hi, n)
+        elif unit is not None:
+            out[name] = r.lo + (r.hi - r.lo) * unit[:, names.index(name)]
         else:
             out[name] = rng.uniform(r.lo, r.hi, n)
     return out
+
+
+def _qmc(sample: str, d: int, n: int, seed: int) -> Arr:
+    """n points of the unit d-cube from ``scipy.stats.qmc`` (lhs or scrambled sobol)."""
+    try:
+        from scipy.stats import qmc  # type: ignore[import-untyped]
+    except ImportError:
+        raise ConfigError(
+            f"--sample {sample} needs scipy (pip install 'kiln-hil[sampling]')"
+        ) from None
+    if sample == "lhs":
+        pts = qmc.LatinHypercube(d=d, seed=seed).random(n)
+    else:
+        import warnings
+
+        with warnings.catch_warnings():  # n not a power of 2: balance warning, still valid
+            warnings.simplefilter("ignore", UserWarning)
+            pts = qmc.Sobol(d=d, scramble=True, seed=seed).random(n)
+    return np.asarray(pts, dtype=float)
 
 
 def variant_kiln(sc: Scenario, params: Mapping[str, Arr], i: int) -> KilnParams:
@@ -175,9 +239,18 @@ def variant_plant(
     sc: Scenario, params: Mapping[str, Arr], i: int, *, max_step: float = 0.01
 ) -> Plant:
     """The scalar :class:`Plant` of variant i at the scenario's initial state, for
-    ``simulate(sc, true_plant=...)`` (the design stays the scenario's)."""
+    ``simulate(sc, true_plant=...)`` (the design stays the scenario's; the sensor
+    noise is not the plant's, see :func:`hil.analysis.noise.normal_pairs`)."""
+    base = build.actuator_params(sc)
+    pmax = tuple(
+        None if base.p_max[ch] is None and math.isinf(v) else v
+        for ch, v in enumerate((float(params["p_max1"][i]), float(params["p_max2"][i])))
+    )
     act = replace(
-        build.actuator_params(sc), tau=(float(params["tau_a1"][i]), float(params["tau_a2"][i]))
+        base,
+        tau=(float(params["tau_a1"][i]), float(params["tau_a2"][i])),
+        p_max=(pmax[0], pmax[1]),
+        delay=float(params["delay"][i]),
     )
     return Plant.at_steady_state(
         variant_kiln(sc, params, i),

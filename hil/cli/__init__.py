@@ -14,6 +14,7 @@ import importlib
 import logging
 import os
 import sys
+from typing import NoReturn
 
 from hil import __version__
 from hil.errors import EXIT_CODES, EXIT_SIGINT, EXIT_SIGPIPE
@@ -35,6 +36,8 @@ SUBCOMMANDS: dict[str, str] = {
     "campaign": "campaign",
     "soak": "soak",
     "send": "send",
+    "embedded": "embedded",
+    "fmu": "fmu",
 }
 
 
@@ -78,6 +81,21 @@ def main(argv: list[str] | None = None) -> int:
     return rc
 
 
+def entry() -> NoReturn:
+    """The ``hil`` console script and ``python -m hil.cli``: :func:`main`, then the end of
+    the process."""
+    rc = main()
+    fmu = sys.modules.get("plant_emulator.fmu.load")
+    if fmu is not None and fmu.python_fmu_loaded():
+        # A pythonfmu FMU ran inside this interpreter and Python's finalization can abort
+        # on the heap it leaves behind; every file is written by now, so end without it.
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 def _stdout_closed() -> int:
     """The reader of stdout went away: point stdout at /dev/null so that Python's own
     flush at exit finds nowhere to fail, and exit as a process killed by SIGPIPE does
@@ -115,4 +133,4 @@ def _main(argv: list[str] | None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

@@ -1,7 +1,5 @@
 """``python -m hil.cli``: the same as the ``hil`` console script."""
 
-import sys
+from hil.cli import entry
 
-from hil.cli import main
-
-sys.exit(main())
+entry()

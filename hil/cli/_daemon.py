@@ -13,9 +13,16 @@ from typing import TYPE_CHECKING
 
 from hil.cli._options import add_config_option, add_events_option
 from hil.cli._zenoh import add_zenoh_option
-from hil.config.dbc import load_codec
-from hil.config.schema import Rig, Scenario, load_rig, load_scenario
-from hil.errors import ConfigError
+from hil.config.dbc import check_scenario, load_codec
+from hil.config.schema import (
+    Rig,
+    Scenario,
+    check_setup,
+    load_rig,
+    load_scenario,
+    resolve_scenario,
+)
+from hil.errors import BusError, ConfigError
 from hil.runtime.events import EventLog
 from hil.telemetry.connect import open_telemetry
 from hil.telemetry.late import LateTelemetry
@@ -29,6 +36,11 @@ if TYPE_CHECKING:
 log = logging.getLogger("hil")
 #: What :func:`opened` yields: the bus, the codec and the telemetry (None without).
 Opened = tuple["can.BusABC", "Codec", "Telemetry | LateTelemetry | None"]
+#: Wall s the emulator listens before it transmits, for another plant on the bus: 20
+#: PlantTemps periods at 1x, and a moment against a start-up of seconds.
+PLANT_LISTEN_S = 0.2
+#: The frames only a plant sends: any of them on the bus before ours is another plant's.
+PLANT_FRAMES = ("PlantTemps", "PlantStatus", "PlantClock", "PlantSession")
 #: How long a daemon's telemetry may take at exit to hand its queued samples to a
 #: recorder that lags (publishers block on a slow subscriber instead of dropping).
 TELEMETRY_CLOSE_S = 8.0
@@ -105,6 +117,8 @@ def load(args: argparse.Namespace) -> Setup:
     if args.rig_name:
         rig = rig.model_copy(update={"rig": rig.rig.model_copy(update={"name": args.rig_name})})
     sc = load_scenario(args.scenario)
+    rig_where = str(args.config or "config/rig.toml")
+    check_setup(rig, sc, rig_where=rig_where, scenario_where=str(resolve_scenario(args.scenario)))
     if getattr(args, "fault", None):
         from hil.faults.spec import parse_faults
 
@@ -149,6 +163,13 @@ def opened(
     from hil.runtime.bus import open_bus
 
     codec = load_codec(setup.rig, args.config)
+    check_scenario(
+        setup.scenario,
+        codec,
+        str(resolve_scenario(args.scenario)),
+        setup.rig,
+        str(args.config or "config/rig.toml"),
+    )
     b = setup.rig.bus
     extra = None
     if receive is not None:
@@ -197,3 +218,43 @@ def event_log(args: argparse.Namespace, *, source: str) -> EventLog:
     """The process's events (``--events``; an EventLog that drops them without one)."""
     path = getattr(args, "events", None)
     return EventLog(Path(path) if path else None, source=source)
+
+
+def refuse_other_plant(
+    bus: can.BusABC,
+    codec: Codec,
+    *,
+    listen_s: float = PLANT_LISTEN_S,
+    channel: str | None = None,
+    clock: Callable[[], float] = time.monotonic,
+) -> None:
+    """Listen ``listen_s`` wall seconds before the emulator's first frame; raise
+    :class:`BusError` if another plant broadcasts on the bus (a ghost emulator of an
+    earlier run, a second rig on the same bus, a real plant): two plants would mix their
+    temperatures into one loop.  Frames of other kinds read meanwhile are dropped: the
+    controller sends nothing before the plant's first temperatures."""
+    ids = {codec.frame_id(n): n for n in PLANT_FRAMES}
+    seen: dict[str, int] = {}
+    control_start: float | None = None
+    deadline = clock() + listen_s
+    while (left := deadline - clock()) > 0:
+        msg = bus.recv(timeout=left)
+        if msg is None:
+            break
+        name = ids.get(msg.arbitration_id)
+        if name is None or msg.is_error_frame or msg.is_remote_frame:
+            continue
+        seen[name] = seen.get(name, 0) + 1
+        if name == "PlantSession":
+            with contextlib.suppress(Exception):
+                control_start = float(codec.decode_unchecked(msg).signals["ControlStart"])
+    if not seen:
+        return
+    what = ", ".join(f"{n} {name}" for name, n in sorted(seen.items(), key=lambda kv: -kv[1]))
+    where = f" on {channel}" if channel else ""
+    since = f" (its control started at t={control_start:g} s)" if control_start else ""
+    raise BusError(
+        f"another plant is broadcasting{where}: {what} frame(s) in {listen_s:g} s before "
+        f"this emulator sent any{since}.  A ghost emulator of an earlier run, or a second "
+        "rig on the same bus; stop it (`pgrep -af 'hil.* emulator'`) or use another channel"
+    )

@@ -3,6 +3,13 @@
 Exits 4 when the design is not feasible and 5 when it is but the sampled loop is
 unstable at an operating point (a limit cycle on the rig); either is said last on
 stderr.
+
+``--map --map-sweep N`` also runs the closed loop at each point of a (cmin, cmax) grid
+(N true c over each point's range, that point's design) and draws where the Set II
+claim holds, next to eq. 72; ``--scheduler`` runs it on a Dask cluster:
+
+    hil analyze --scenario paper-set2 --map --map-sweep 64 --map-grid 9 \
+        --engine compiled --scheduler local:2 --out out/map.png
 """
 
 from __future__ import annotations
@@ -11,6 +18,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from hil.errors import EXIT_INFEASIBLE, EXIT_OK, RunFailed
 
@@ -38,6 +46,28 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="FILE.png",
         help="where --map writes (default analyze-map.png)",
     )
+    p.add_argument(
+        "--map-sweep",
+        type=int,
+        metavar="N",
+        help="with --map: a closed-loop sweep of N variants at each (cmin, cmax) grid "
+        "point, drawn to OUT-closed-loop.png",
+    )
+    p.add_argument(
+        "--map-grid",
+        type=int,
+        default=7,
+        metavar="K",
+        help="points per axis of the --map-sweep grid (default 7)",
+    )
+    p.add_argument(
+        "--engine", choices=["numpy", "compiled"], default="numpy", help="--map-sweep's loop"
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run --map-sweep on a Dask cluster (an address, or local:N)",
+    )
     p.set_defaults(func=run)
 
 
@@ -59,10 +89,13 @@ def run(args: argparse.Namespace) -> int:
             )
         except OSError as exc:
             raise ConfigError(f"--out: cannot write {args.out}: {exc.strerror}") from None
+    closed = _closed_loop_map(args, sc) if args.map and args.map_sweep else None
     if args.json:
         out = res.as_dict()
         if written is not None:
             out["map"] = str(written)
+        if closed is not None:
+            out["closed_loop_map"] = closed
         print(json.dumps(out, indent=2, allow_nan=True))
     else:
         i, w = res.initial, res.worst
@@ -103,6 +136,11 @@ def run(args: argparse.Namespace) -> int:
             print("feasible")
         if written is not None:
             print(f"wrote {written}")
+        if closed is not None:
+            print(
+                f"closed loop over the (cmin, cmax) grid: the Set II claim holds at "
+                f"{closed['points_all_met']} of {closed['points']} points; wrote {closed['file']}"
+            )
     for warning in res.warnings:
         print(f"warning: {warning}", file=sys.stderr)
     if not res.feasible:
@@ -121,3 +159,46 @@ def run(args: argparse.Namespace) -> int:
             "expect a limit cycle"
         )
     return EXIT_OK
+
+
+def _closed_loop_map(args: argparse.Namespace, sc: Any) -> dict[str, Any]:
+    """The design map (a closed-loop sweep per grid point), drawn; its summary."""
+    import numpy as np
+
+    from hil.analysis import robustness, sweep
+    from hil.errors import ConfigError
+    from hil.reports.map_figure import plot_closed_loop_map
+
+    if args.map_sweep < 1:
+        raise ConfigError(f"--map-sweep: need at least 1 variant per point, got {args.map_sweep}")
+    params, design, cmin, cmax = robustness.design_grid(
+        sc, points=args.map_grid, per_point=args.map_sweep
+    )
+    if args.scheduler:
+        from hil.studies import distributed
+
+        with distributed.connect(args.scheduler) as client:
+            sw = distributed.run_sweep(
+                client, sc, params, force=True, engine=args.engine, design=design
+            )
+    else:
+        from hil.cli.sweep import tune_malloc
+
+        tune_malloc()
+        sw = sweep.run_sweep(sc, params, force=True, engine=args.engine, design=design)
+    dm = robustness.design_map(sw, cmin, cmax, sc)
+    path = args.out.with_name(args.out.stem + "-closed-loop.png")
+    try:
+        plot_closed_loop_map(dm, path, title=f"{sc.name}: closed loop at each (cmin, cmax)")
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot write {path}: {exc.strerror}") from None
+    return {
+        "cmin": dm.cmin.tolist(),
+        "cmax": dm.cmax.tolist(),
+        "per_point": dm.per_point,
+        "met_fraction": dm.met.tolist(),
+        "diverged_fraction": dm.diverged.tolist(),
+        "points": int(dm.met.size),
+        "points_all_met": int(np.sum(dm.met == 1.0)),
+        "file": str(path),
+    }

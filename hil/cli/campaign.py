@@ -3,7 +3,9 @@
 One ``hil up --bus native`` run per fault (fault at 30 s for 10 s of a 60 s
 paper-set2 run, after a baseline run without a fault), then bad input: 10^5
 fuzzed CAN frames, hypothesis-generated broken config files and malformed
-Zenoh payloads.  Writes DIR/campaign.md and DIR/campaign.json (with --junit
+Zenoh payloads.  ``--controller`` / ``--controller-cmd`` runs it against another
+controller (the faults on the built-in controller's own frames are then skipped).
+Writes DIR/campaign.md and DIR/campaign.json (with --junit
 FILE.xml also a JUnit report for CI); exits 5 when a safety property is
 violated.  Without vcan on this kernel the whole campaign runs inside one
 ``hil sandbox`` guest (at --speed 2).
@@ -17,6 +19,7 @@ import sys
 from pathlib import Path
 
 from hil.cli._runs import add_run_options, run_in_sandbox_if_needed, speed_and_where
+from hil.cli.up import add_controller_options, controller_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -40,6 +43,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="only the faults of these kinds (of the set)",
     )
     p.add_argument("--no-bad-input", action="store_true", help="skip the fuzzing part")
+    add_controller_options(p)
     p.add_argument(
         "--junit",
         type=Path,
@@ -62,6 +66,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="hypothesis examples per config file kind (default 300)",
     )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the fault runs as tasks on a Dask cluster whose workers declare the "
+        "'rig' resource (tcp://host:8786), or local:N (docs/sweep.md)",
+    )
     p.set_defaults(func=run)
 
 
@@ -73,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.studies.campaign.fuzz import require_extras
     from hil.studies.campaign.report import markdown
     from hil.studies.campaign.runner import run_campaign
+    from hil.studies.distributed import CampaignDispatch
 
     faults = (
         list(plan.DEFAULT_FAULTS)
@@ -93,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         require_extras()
     if args.speed is not None and not 0 < args.speed <= 1000:
         raise ConfigError(f"--speed: {args.speed} outside (0, 1000]")
+    ctl = controller_args(args, what="a campaign")
     rc = run_in_sandbox_if_needed(args, "campaign")
     if rc is not None:
         return rc
@@ -109,6 +121,8 @@ def run(args: argparse.Namespace) -> int:
         fuzz_n=args.fuzz_frames or plan.FUZZ_FRAMES,
         config_examples=args.config_examples or plan.CONFIG_EXAMPLES,
         where=where,
+        controller_args=ctl,
+        dispatch=CampaignDispatch(args.scheduler) if args.scheduler else None,
     )
     (out / "campaign.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
     (out / "campaign.md").write_text(markdown(result))

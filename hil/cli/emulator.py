@@ -42,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
                 n += 1
             if n:
                 log.info("discarded %d frames received on standby", n)
+        else:  # a replacement on standby takes over its own rig's plant: no listen
+            _daemon.refuse_other_plant(bus, codec, channel=args.channel)
         return main_emulator(
             scenario=setup.scenario,
             rig=setup.rig,

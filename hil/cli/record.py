@@ -19,7 +19,7 @@ from urllib.parse import quote
 from hil.cli._options import add_events_option, add_nice_option
 from hil.cli._zenoh import add_zenoh_option
 from hil.errors import EXIT_FAILED, EXIT_OK
-from hil.recording.rrd import rerun_cli
+from hil.recording.rrd import commit_recording, partial_path, rerun_cli
 from hil.runtime.process import lower_priority
 
 log = logging.getLogger(__name__)
@@ -125,9 +125,15 @@ class LiveViewer:
             self.url = f"http://127.0.0.1:{web}/?url={quote(proxy, safe='')}"
         try:
             # Own session: a Ctrl-C in the terminal reaches the recorder only; it stops the
-            # web server itself, and a native window stays open for the user.
+            # web server itself (which also dies with a killed recorder), and a native
+            # window stays open for the user.
+            from hil.runtime.pdeath import preexec
+
             self.proc = subprocess.Popen(
-                [*args, proxy], stdin=subprocess.DEVNULL, start_new_session=True
+                [*args, proxy],
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+                preexec_fn=preexec() if self.url is not None else None,
             )
         except OSError as exc:
             raise HilError(f"cannot start the rerun viewer ({args[0]}): {exc}") from exc
@@ -207,8 +213,11 @@ def run(args: argparse.Namespace) -> int:
             viewer = LiveViewer()
             if viewer.url:
                 print(f"live web viewer: {viewer.url}", flush=True)
+        args.out.unlink(missing_ok=True)  # an earlier run's file is not this run's
         rec = open_recording(
-            args.out, footer=args.footer, extra_sinks=[viewer.sink] if viewer else []
+            partial_path(args.out),
+            footer=args.footer,
+            extra_sinks=[viewer.sink] if viewer else [],
         )
         flush_s = args.flush_s or (LIVE_FLUSH_S if args.live else DEFAULT_FLUSH_S)
         stats = run_recorder(
@@ -228,5 +237,9 @@ def run(args: argparse.Namespace) -> int:
             viewer.close()
         if ready_file is not None:
             ready_file.unlink(missing_ok=True)
+    committed, why = commit_recording(args.out, footer=args.footer)
+    if not committed:
+        log.error("recorder: %s", why)
+        return EXIT_FAILED
     log.info("recorder: wrote %s", args.out)
     return EXIT_FAILED if (stats.lost or stats.overflow or stats.sink_errors) else EXIT_OK

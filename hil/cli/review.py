@@ -1,4 +1,9 @@
-"""``hil review``: metrics (and optionally a plot or the viewer) of a recorded run."""
+"""``hil review``: metrics (and optionally a plot or the viewer) of a recorded run.
+
+Any controller: a recording without the built-in controller's telemetry is reviewed
+from the bus and the plant, with the references of ``--scenario``; the controller's
+timing on the wire (the tap's) is shown beside its own where both are recorded.
+"""
 
 from __future__ import annotations
 
@@ -25,7 +30,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--json",
         action="store_true",
-        help="print one JSON object (the metric keys, samples, duration_s)",
+        help="print one JSON object (the metric keys, samples, duration_s; wire and "
+        "controller_timing where recorded)",
     )
     p.add_argument(
         "--plot",
@@ -39,7 +45,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--scenario",
         metavar="NAME_OR_PATH",
         help="the scenario the recording ran (the recording does not name it): its ±φ "
-        "band on --plot's figure, and the offline run of --compare-offline",
+        "band on --plot's figure, the offline run of --compare-offline, and the "
+        "references of a run without the built-in controller's telemetry (another "
+        "controller: reviewed from the bus and the plant)",
     )
     p.add_argument(
         "--compare-offline",
@@ -117,8 +125,8 @@ def run(args: argparse.Namespace) -> int:
         from hil.reports.export import check_suffix
 
         check_suffix(args.out)
-    traces = load_traces(args.recording)
-    result = summarize(traces)
+    traces = load_traces(args.recording, scenario)
+    result = summarize(traces, faults=scenario.faults if scenario is not None else ())
     if args.json:
         # Strict JSON: a diverged run's inf/nan metrics become null.
         finite = {

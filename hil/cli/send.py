@@ -10,6 +10,11 @@ Values are physical (in the DBC's units) or a value-table name, checked against 
 DBC.  E2E (CRC and rolling counter) is filled in by the rig's encoder; the counter of
 each message goes on across invocations (a state file, see ``--state``).  The bus is
 the rig file's ``[bus]``, ``--interface``/``--channel`` override it.
+
+SetPoints and PlantCommand are privileged: with a key (``--key FILE``, else the rig
+file's ``security.key_file``) each frame is followed by its authenticator frame
+(SetPointsAuth, PlantCommandAuth); without one they are sent bare only when the rig
+file allows unauthenticated ones (``security.allow_unauthenticated``, a lab bench).
 """
 
 from __future__ import annotations
@@ -18,8 +23,14 @@ import argparse
 import logging
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hil.cli._options import add_config_option
+
+if TYPE_CHECKING:
+    from hil.config.security import SecuritySection
+    from hil.protocol.codec import Codec
+    from hil.runtime.secure import Signer
 
 log = logging.getLogger("hil.send")
 
@@ -81,6 +92,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="the counter state file (default $KILN_HIL_STATE_DIR/counters.json, else "
         "$XDG_STATE_HOME/kiln-hil/counters.json, else ~/.local/state/kiln-hil/counters.json)",
     )
+    p.add_argument(
+        "--key",
+        type=Path,
+        metavar="FILE",
+        help="the AES-128 key (16 bytes or 32 hex digits, mode 600) that authenticates "
+        "SetPoints/PlantCommand (default the rig file's security.key_file)",
+    )
     p.add_argument("--force", action="store_true", help="send a message another node owns (a test)")
     p.add_argument(
         "--dry-run",
@@ -120,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
         operator.parse_assignments(args.message, args.signals),
         force=args.force,
     )
+    signer = make_signer(frame.name, codec, rig.security, args.key)
     count, period = schedule(frame.name, frame.frame.cycle_time_s, frame.frame.send_type, args)
     wall_period = period / args.speed
     # The counters are kept per bus: the interface and channel the bus opens with
@@ -134,8 +153,12 @@ def run(args: argparse.Namespace) -> int:
 
     def report(s: Sent) -> None:
         what = "would send" if args.dry_run else "sent"
+        auth = ""
+        if signer is not None and s.auth is not None:
+            aid = codec.frame_id(signer.auth_frame)
+            auth = f" + {signer.auth_frame} {cansend_text(aid, s.auth)} counter {s.auth_counter}"
         print(
-            f"{what} {frame.name} {cansend_text(fid, s.data)} counter {s.counter}: "
+            f"{what} {frame.name} {cansend_text(fid, s.data)} counter {s.counter}{auth}: "
             f"{frame.describe()}",
             flush=True,
         )
@@ -160,16 +183,44 @@ def run(args: argparse.Namespace) -> int:
                 counter=args.counter,
                 wait=stop.wait,
                 on_sent=report if count == 1 or args.dry_run else lambda s: None,
+                signer=signer,
             )
         finally:
             if bus is not None:
                 bus.shutdown()
     if count > 1 and not args.dry_run and sent:
+        auth = f" (each with its {signer.auth_frame})" if signer is not None else ""
         print(
-            f"sent {len(sent)} x {frame.name} every {wall_period:g} s (wall), counters "
+            f"sent {len(sent)} x {frame.name}{auth} every {wall_period:g} s (wall), counters "
             f"{sent[0].counter}..{sent[-1].counter}: {frame.describe()}"
         )
     return stop.exit_code
+
+
+def make_signer(
+    name: str, codec: Codec, security: SecuritySection, key: Path | None
+) -> Signer | None:
+    """The signer for privileged frame ``name`` (None: sent without an authenticator,
+    which only a rig that allows unauthenticated ones takes); a ConfigError when the
+    receivers would refuse what is sent."""
+    from hil.errors import ConfigError
+    from hil.runtime.operator import privileged
+    from hil.runtime.secure import Signer, read_key, secured_pdus
+
+    if name not in privileged(codec):
+        if key is not None:
+            raise ConfigError(f"--key: {name} is not a privileged frame (it has no authenticator)")
+        return None
+    path = key if key is not None else security.key_file
+    if path is None:
+        if security.allow_unauthenticated:
+            return None
+        raise ConfigError(
+            f"{name} is a privileged frame and the rig file's [security] has no key_file and "
+            "allow_unauthenticated false, so the daemons refuse it: give --key FILE (the rig's "
+            "key), or set security.allow_unauthenticated = true on a lab bench"
+        )
+    return Signer(read_key(path), secured_pdus(codec)[name])
 
 
 def schedule(

@@ -68,7 +68,16 @@ def run(args: argparse.Namespace) -> int:
     sc = build.with_overrides(
         load_scenario(args.scenario), tuning=args.tuning, delay_samples=args.delay_samples
     )
-    res = simulate(sc, force=args.force)
+    plant = None
+    if sc.plant.fmu is not None:  # the scenario's plant FMU against the controller
+        from plant_emulator.fmu.load import FmuPlant
+
+        plant = FmuPlant(sc)
+    try:
+        res = simulate(sc, force=args.force, true_plant=plant)
+    finally:
+        if plant is not None:
+            plant.close()
     out: dict[str, object] = dict(res.metrics)
     out["feasible"] = res.feasible
     if res.failing:

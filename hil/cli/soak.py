@@ -8,7 +8,8 @@ process at the start, after a minute and at the end, the overruns, the CAN frame
 and telemetry samples lost, and the plant's safety.  Writes DIR/soak.md and
 DIR/soak.json; exits 5 when a safety property is violated.  Without vcan on this
 kernel the rig runs inside the UML sandbox (at --speed 2), its recorder on the host
-where it can (``hil up --recorder``).
+where it can (``hil up --recorder``).  ``--controller`` / ``--controller-cmd``: against
+another controller (as ``hil up``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import sys
 from pathlib import Path
 
 from hil.cli._runs import SANDBOX_SPEED, add_run_options, in_guest, speed_and_where
+from hil.cli.up import add_controller_options, controller_args
 from hil.errors import EXIT_FAILED, EXIT_OK
 
 
@@ -53,6 +55,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="auto",
         help="without native vcan: where the recorder runs (hil up --recorder)",
     )
+    add_controller_options(p)
     p.set_defaults(func=run)
 
 
@@ -72,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--every {every:g}: {exc}") from None
     if args.speed is not None and not 0 < args.speed <= 1000:
         raise ConfigError(f"--speed: {args.speed} outside (0, 1000]")
+    ctl = controller_args(args, what="a soak")
     out = (args.out or Path("out") / "soak").resolve()
     if args.analyze:
         res, md = soak.reanalyze(out, config=args.config)
@@ -98,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         where=where,
         footer=args.footer,
         bus=bus,
-        up_args=up_args,
+        up_args=(*up_args, *ctl),
     )
     return _write(out, res, md, as_json=args.json)
 

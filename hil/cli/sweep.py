@@ -9,12 +9,20 @@ Without --vary, c is drawn over the design's own [cmin, cmax]; ``--vary none``
 runs N copies of the nominal plant.  Prints the distribution of every metric,
 the diverged fraction and the worst variants; --out DIR writes sweep.csv (one
 row per variant) and summary.json.
+
+--engine compiled runs the loop compiled with numba; --scheduler ADDRESS (or
+local:N) runs the variants as blocks on a Dask cluster, with the same results:
+
+    hil sweep --scenario paper-set2 --samples 100000 --sample sobol \
+        --vary c=300:3000 --vary tau_a1=±50% --vary delay=0:0.5 \
+        --engine compiled --scheduler local:2
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -47,11 +55,40 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--vary",
         action="append",
         metavar="SPEC",
-        help="NAME=LO:HI or NAME=±P%%, comma-separated, for NAME in c, V1, V2, S1, "
-        "S2, S12, Rw, d0, tau_a1, tau_a2 (default: c over the design's "
-        "[cmin, cmax]; 'none': the nominal plant only)",
+        help="NAME=LO:HI or NAME=±P%%, comma-separated or repeated, for NAME in c, V1, "
+        "V2, S1, S2, S12, Rw, d0, tau_a1, tau_a2, p_max1, p_max2 (W), delay (s), "
+        "noise (K) (default: c over the design's [cmin, cmax]; 'none': the nominal "
+        "plant only)",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--sample",
+        choices=["uniform", "lhs", "sobol"],
+        default="uniform",
+        help="how the variants are drawn: independent uniform draws, a Latin hypercube "
+        "or scrambled Sobol points over the varied parameters (default uniform)",
+    )
+    p.add_argument(
+        "--engine",
+        choices=["numpy", "compiled"],
+        default="numpy",
+        help="the batched loop: numpy, or compiled with numba (same results; "
+        "needs kiln-hil[compiled])",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the variants as tasks on a Dask cluster: a scheduler address "
+        "(tcp://host:8786) or local:N for N local worker processes "
+        "(needs kiln-hil[distributed])",
+    )
+    p.add_argument(
+        "--block",
+        type=int,
+        metavar="N",
+        help="variants per batched block, the unit of a cluster task (default 10000 "
+        "in one process, 5000 on a cluster)",
+    )
     p.add_argument(
         "--grid",
         action="store_true",
@@ -116,21 +153,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def tune_malloc() -> None:
-    """Keep glibc from returning freed heap to the OS after every numpy temporary.
+    """:func:`hil.studies.distributed.tune_malloc` (imported when a sweep runs)."""
+    from hil.studies.distributed import tune_malloc as tune
 
-    A batched step allocates and frees a few hundred 80 kB arrays; with the
-    default 128 kB trim threshold glibc gives the pages back and faults them in
-    again, which makes the control law ~5x slower.  No-op where mallopt is missing.
-    """
-    try:
-        import ctypes
-        import ctypes.util
-
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        libc.mallopt(-1, 512 * 1024 * 1024)  # M_TRIM_THRESHOLD
-        libc.mallopt(-3, 32 * 1024 * 1024)  # M_MMAP_THRESHOLD
-    except (OSError, AttributeError):
-        pass
+    tune()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -147,23 +173,64 @@ def run(args: argparse.Namespace) -> int:
         delay_samples=args.delay_samples,
         duration_s=args.duration,
     )
+    if sc.plant.fmu is not None:  # the variants are of the built-in model
+        raise ConfigError(
+            f"scenario {sc.name!r}: the plant is the FMU {sc.plant.fmu} (key 'plant.fmu'); "
+            "hil sweep varies the built-in model only"
+        )
     sweep.check_options(args.samples, args.by, args.worst)
-    todo = sweep.plan(sc, args.vary, args.samples, seed=args.seed, grid=args.grid)
+    if args.block is not None and args.block < 1:
+        raise ConfigError(f"--block: need at least 1 variant per block, got {args.block}")
+    todo = sweep.plan(
+        sc, args.vary, args.samples, seed=args.seed, grid=args.grid, sample=args.sample
+    )
     for w in todo.warnings:
         print(f"warning: {w}", file=sys.stderr)
     show = sys.stderr.isatty() if args.progress is None else args.progress
-    bar = ProgressBar(f"{sc.name} x{args.samples}") if show else None
     tune_malloc()
     t0 = time.perf_counter()
-    sw = sweep.run_sweep(sc, todo.params, force=args.force, vary=todo.vary, progress=bar)
+    if args.scheduler:
+        from hil.studies import distributed
+
+        with distributed.connect(args.scheduler) as client:
+            sw = distributed.run_sweep(
+                client,
+                sc,
+                todo.params,
+                force=args.force,
+                vary=todo.vary,
+                engine=args.engine,
+                seed=args.seed,
+                block=args.block or distributed.DEFAULT_BLOCK,
+                progress=show,
+            )
+    else:
+        bar = ProgressBar(f"{sc.name} x{args.samples}") if show else None
+        sw = sweep.run_sweep(
+            sc,
+            todo.params,
+            force=args.force,
+            vary=todo.vary,
+            progress=bar,
+            engine=args.engine,
+            seed=args.seed,
+            block=args.block or sweep.BLOCK,
+        )
     wall = time.perf_counter() - t0
     summ = sweep.summary(sw, by=args.by, count=args.worst)
-    summ.update(seed=args.seed, grid=args.grid, wall_s=wall)
+    summ.update(
+        seed=args.seed,
+        grid=args.grid,
+        sample=args.sample,
+        engine=args.engine,
+        scheduler=args.scheduler,
+        wall_s=wall,
+    )
     if args.out:
         try:
             args.out.mkdir(parents=True, exist_ok=True)
             write_csv(args.out / SWEEP_CSV, sw)
-            (args.out / SUMMARY_JSON).write_text(json.dumps(summ, indent=2) + "\n")
+            (args.out / SUMMARY_JSON).write_text(json.dumps(_strict(summ), indent=2) + "\n")
         except OSError as exc:
             raise ConfigError(f"--out: cannot write to {args.out}: {exc.strerror}") from None
         summ["files"] = [str(args.out / SWEEP_CSV), str(args.out / SUMMARY_JSON)]
@@ -172,12 +239,18 @@ def run(args: argparse.Namespace) -> int:
 
         summ.setdefault("files", []).append(str(plot_sweep(sw, args.plot)))
     if args.json:
-        print(json.dumps(summ, indent=2))
+        print(json.dumps(_strict(summ), indent=2))
     else:
         print(sweep_text(summ, list(sw.vary)))
         print(f"\n{sw.n} variants in {wall:.2f} s wall")
         for f in summ.get("files", []):
             print(f"wrote {f}")
+    if sw.inexact_kept:
+        print(
+            f"note: {sw.inexact_kept} variant(s) with sensor noise stopped inside a reference "
+            "ramp: their time metrics are the batch's (the scalar loop has no noise)",
+            file=sys.stderr,
+        )
     if sw.rerun:
         print(
             f"note: {len(sw.rerun)} variant(s) stopped inside a reference ramp and were "
@@ -185,3 +258,15 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     return 0
+
+
+def _strict(obj: object) -> object:
+    """``obj`` as strict JSON can carry it: a non-finite number (an unlimited heat source's
+    ``p_max``) becomes null, which every JSON parser reads."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_strict(v) for v in obj]
+    return obj

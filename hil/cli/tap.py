@@ -46,6 +46,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="publish every Nth frame of each ID to Zenoh (the log keeps all)",
     )
+    p.add_argument(
+        "--cmd-period",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the controller's nominal HeatCmd period in simulated s (the scenario's "
+        "1/design.rate_hz; default the DBC's cycle time): on-wire timing is measured "
+        "against it (the 'wire' stream and the summary)",
+    )
     p.add_argument("--rig", dest="rig_name", metavar="NAME", help="rig name for telemetry")
     p.add_argument("--no-telemetry", action="store_true", help="do not publish over Zenoh")
     add_zenoh_option(p)
@@ -99,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         if args.no_telemetry or not rig.telemetry.enabled
         else open_telemetry(rig, role="tap", source="bus", events=events)
     )
-    tap = Tap(codec, tel, speed=args.speed, every=args.every)
+    tap = Tap(codec, tel, speed=args.speed, every=args.every, cmd_period_s=args.cmd_period)
     listeners: list[can.Listener] = [tap]
     writer = None
     if args.log is not None:
@@ -122,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
         _drain(bus, fanout, max_s=DRAIN_S)
         if writer is not None:
             writer.stop()
+        tap.publish_wire()  # the whole run's on-wire timing, last
         if tel is not None:
             tel.close()
         events.close()

@@ -2,8 +2,9 @@
 
 Validates every file first (rig, scenario, DBC, Zenoh configuration, the design's
 feasibility) and starts nothing if any is wrong.  Then starts the recorder (with
-``--record``), the plant emulator and the controller as separate processes and
-supervises them: a child that dies ends the run, the others are stopped cleanly,
+``--record``), the plant emulator and the controller (``--controller
+builtin|embedded|none``, or your own program with ``--controller-cmd``) as separate
+processes and supervises them: a child that dies ends the run, the others are stopped cleanly,
 and the exit status says so.  At the end, the metrics of ``hil review`` computed
 from the recording.
 
@@ -22,6 +23,7 @@ from pathlib import Path
 from hil.cli._options import add_config_option
 from hil.cli._zenoh import add_zenoh_option
 from hil.rig.options import NATIVE_SPEED, SANDBOX_SPEED
+from hil.rig.pace import speed_arg
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -40,12 +42,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--speed",
-        type=float,
+        type=speed_arg,
         default=None,
-        metavar="N",
+        metavar="N|auto",
         help=f"simulated seconds per wall second (default {NATIVE_SPEED:g} on native "
         f"vcan, {SANDBOX_SPEED:g} in the sandbox, whose single emulated CPU "
-        "sustains less, 1 on a real CAN interface)",
+        "sustains less, 1 on a real CAN interface); auto: the highest this machine "
+        "is measured to sustain",
     )
     p.add_argument(
         "--duration",
@@ -93,6 +96,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "CAN_CHANNEL, then vcan0)",
     )
     add_zenoh_option(p)
+    add_controller_options(p)
     p.add_argument("--force", action="store_true", help="run an infeasible design anyway")
     p.add_argument(
         "--run-dir",
@@ -119,6 +123,54 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(a `hil babble` process) are done here, the rest by the daemons",
     )
     p.set_defaults(func=run)
+
+
+def add_controller_options(p: argparse.ArgumentParser) -> None:
+    """``--controller`` and ``--controller-cmd`` (also ``hil campaign``'s and ``hil soak``'s)."""
+    from hil.rig.options import CONTROLLER_KINDS
+
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLER_KINDS,
+        default="builtin",
+        help="who controls the plant: builtin (hil controller, the default), embedded "
+        "(the C reference controller), none (no controller is started: the plant holds "
+        "until a node sends HeatCmd, e.g. an ECU or a program started by hand)",
+    )
+    p.add_argument(
+        "--controller-cmd",
+        default=None,
+        metavar='"CMD ARGS..."',
+        help="start your own program as the controller, supervised like the built-in "
+        "one; it gets KILN_HIL_CHANNEL, _INTERFACE, _SPEED, _SCENARIO, _DBC, _RIG, "
+        "_DURATION_S, _READY_FILE in its environment and must speak the DBC "
+        "(docs/controllers.md).  Any controller but the built-in one is judged on the "
+        "wire: the tap runs",
+    )
+
+
+def controller_args(args: argparse.Namespace, *, what: str) -> tuple[str, ...]:
+    """``hil up``'s arguments for the controller of ``args`` (``hil campaign``'s and
+    ``hil soak``'s runs), checked now: a ConfigError naming a bad one; ``none`` is
+    refused (``what`` needs a controller that ``hil up`` starts)."""
+    from hil.errors import ConfigError
+    from hil.rig.commands import controller_cmd_argv
+
+    cmd = getattr(args, "controller_cmd", None)
+    kind = getattr(args, "controller", "builtin")
+    if cmd is not None:
+        if kind != "builtin":
+            raise ConfigError(
+                f"--controller-cmd {cmd!r} with --controller {kind}: give one of them"
+            )
+        controller_cmd_argv(cmd)
+        return ("--controller-cmd", cmd)
+    if kind == "none":
+        raise ConfigError(
+            f"--controller none: {what} needs a controller that hil up starts "
+            "(builtin, embedded or --controller-cmd CMD)"
+        )
+    return () if kind == "builtin" else ("--controller", kind)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -22,9 +22,12 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from hil.config.fmu import FmuMap, fmu_path
+from hil.config.security import SecuritySection
 from hil.errors import ConfigError
 from hil.faults.spec import KINDS as FAULT_KINDS
 from hil.faults.spec import FaultSpec
+from hil.protocol.e2e_sm import P01Config, SMConfig
 from hil.resources import CONFIG_DIR, RIG_FILE, SCENARIO_DIR, shipped_path
 
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -62,12 +65,19 @@ class PlantSection(_Strict):
     p_max: tuple[Pos | None, Pos | None] = (None, None)
     transport_delay_s: NonNeg = 0.0
     kiln: KilnGeometry = KilnGeometry()
+    # A plant FMU instead of the built-in model (path relative to the scenario file),
+    # its variables per DBC signal and start values for it (hil.config.fmu).
+    fmu: Annotated[str, Field(min_length=1)] | None = None
+    fmu_map: FmuMap = FmuMap()
+    fmu_start: dict[str, Finite] = {}
 
     @model_validator(mode="after")
     def _limits(self) -> PlantSection:
         for i, (lo, hi) in enumerate(zip(self.p_min, self.p_max, strict=True)):
             if lo is not None and hi is not None and not lo < hi:
                 raise ValueError(f"p_min[{i}] = {lo} must be below p_max[{i}] = {hi}")
+        if self.fmu is None and (self.fmu_start or self.fmu_map != FmuMap()):
+            raise ValueError("fmu_map and fmu_start need fmu (the plant FMU's path)")
         return self
 
 
@@ -223,6 +233,10 @@ class EmulatorSection(_Strict):
     sensor_quant_K: NonNeg = 0.0
     sensor_offset_K: tuple[Finite, Finite] = (0.0, 0.0)
     interlock_dT_K: Pos = 1500.0
+    # an interlock reset is taken only with both kilns this far below interlock_dT_K ...
+    interlock_reset_margin_K: NonNeg = 50.0
+    # ... and a running controller's command at most this old (sim s)
+    interlock_reset_live_s: Pos = 0.1
     heat_min_W: tuple[Finite, Finite] = (0.0, 0.0)  # the rig's heat sources: commands are
     heat_max_W: tuple[Pos, Pos] = (500_000.0, 500_000.0)  # clamped to this rating
 
@@ -265,6 +279,56 @@ class TelemetrySection(_Strict):
     record_footer: bool = True
 
 
+class ValiditySection(_Strict):
+    """When a run's figures count (:mod:`hil.runtime.validity`): beyond these bounds the
+    machine did not keep real time and the run is INVALID."""
+
+    max_skipped_share: Annotated[float, Field(ge=0, le=1)] = 0.2  # of a daemon's cycles
+    max_stale_episodes: Annotated[int, Field(ge=0)] = 0  # SAFE on stale data, not injected
+    max_watchdog_trips: Annotated[int, Field(ge=0)] = 0  # besides those of faults and the end
+    fault_recovery_s: NonNeg = 3.0  # sim s after a fault in which its effects are its own
+    check_s: Annotated[float, Field(ge=0, le=600, allow_inf_nan=False)] = 5.0  # wall: early
+
+
+class E2ESection(_Strict):
+    """The daemons' E2E receive side for their peer's cyclic frames (``hil.protocol.e2e_sm``):
+    the Profile 1 receiver's parameters that the DBC does not carry, the arrival-time
+    check and the E2E state machine.  MaxDeltaCounterInit stays the DBC's, per frame."""
+
+    max_no_new_or_repeated_data: Annotated[int, Field(ge=0, le=14)] = 0
+    sync_counter_init: Annotated[int, Field(ge=1, le=14)] = 2
+    # a frame this many of its sender's periods after the previous one is EARLY; 0 = off
+    min_gap_cycles: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.1
+    window_size: Annotated[int, Field(ge=1, le=64)] = 6
+    min_ok_state_init: Annotated[int, Field(ge=1, le=64)] = 2
+    max_error_state_init: Annotated[int, Field(ge=0, le=63)] = 1
+    min_ok_state_valid: Annotated[int, Field(ge=1, le=64)] = 2
+    max_error_state_valid: Annotated[int, Field(ge=0, le=63)] = 2
+    min_ok_state_invalid: Annotated[int, Field(ge=1, le=64)] = 4
+    max_error_state_invalid: Annotated[int, Field(ge=0, le=63)] = 1
+
+    @model_validator(mode="after")
+    def _window(self) -> E2ESection:
+        for state in ("init", "valid", "invalid"):
+            if getattr(self, f"min_ok_state_{state}") > self.window_size:
+                raise ValueError(f"min_ok_state_{state} must not exceed window_size")
+            if getattr(self, f"max_error_state_{state}") >= self.window_size:
+                raise ValueError(f"max_error_state_{state} must be below window_size")
+        return self
+
+    def sm(self) -> SMConfig:
+        """The state machine's configuration."""
+        return SMConfig(**{f: getattr(self, f) for f in SMConfig.__dataclass_fields__})
+
+    def p01(self, max_delta_counter_init: int) -> P01Config:
+        """The Profile 1 receiver's configuration for a frame with that DBC delta."""
+        return P01Config(
+            max_delta_counter_init=max_delta_counter_init,
+            max_no_new_or_repeated_data=self.max_no_new_or_repeated_data,
+            sync_counter_init=self.sync_counter_init,
+        )
+
+
 class Rig(_Strict):
     rig: RigSection = RigSection()
     bus: BusSection = BusSection()
@@ -272,6 +336,9 @@ class Rig(_Strict):
     controller: ControllerSection = ControllerSection()
     realtime: RealtimeSection = RealtimeSection()
     telemetry: TelemetrySection = TelemetrySection()
+    security: SecuritySection = SecuritySection()
+    validity: ValiditySection = ValiditySection()
+    e2e: E2ESection = E2ESection()
 
 
 # ----------------------------------------------------------------------------- loading
@@ -312,18 +379,91 @@ def _format(path: Path, exc: ValidationError) -> str:
 
 def load_scenario_file(path: Path) -> Scenario:
     try:
-        return Scenario.model_validate(_read_toml(path))
+        sc = Scenario.model_validate(_read_toml(path))
     except ValidationError as exc:
         raise ConfigError(_format(path, exc)) from None
+    if sc.plant.fmu is not None:  # relative to the scenario file, absolute from here on
+        plant = sc.plant.model_copy(update={"fmu": fmu_path(sc.plant.fmu, path)})
+        sc = sc.model_copy(update={"plant": plant})
+    return sc
 
 
 def load_rig(path: Path | None = None) -> Rig:
     """The rig configuration (the shipped ``rig.toml`` when no path is given)."""
     path = path or RIG_FILE
     try:
-        return Rig.model_validate(_read_toml(path))
+        rig = Rig.model_validate(_read_toml(path))
     except ValidationError as exc:
         raise ConfigError(_format(path, exc)) from None
+    check_rig(rig, str(path))
+    return rig
+
+
+# ----------------------------------------------------------------------------- cross-checks
+
+
+def check_rig(rig: Rig, where: str) -> None:
+    """Values of one rig file that must agree; a ConfigError names both keys.
+
+    The controller must go SAFE on stale temperatures before the plant's watchdog
+    drops it, or a stale episode ends in a watchdog trip instead of a safe stop; a
+    reset margin as large as the threshold could never be met."""
+    c, em = rig.controller, rig.emulator
+    if not c.stale_timeout_s < em.watchdog_timeout_s:
+        raise ConfigError(
+            f"{where}: key 'controller.stale_timeout_s' ({c.stale_timeout_s:g} s) must be "
+            f"below key 'emulator.watchdog_timeout_s' ({em.watchdog_timeout_s:g} s): the "
+            "controller goes safe on stale data before the plant's watchdog trips"
+        )
+    if not em.interlock_reset_margin_K < em.interlock_dT_K:
+        raise ConfigError(
+            f"{where}: key 'emulator.interlock_reset_margin_K' ({em.interlock_reset_margin_K:g}"
+            f" K) must be below key 'emulator.interlock_dT_K' ({em.interlock_dT_K:g} K)"
+        )
+
+
+#: 0 K in degrees Celsius.
+ABSOLUTE_ZERO_C = -273.15
+
+
+def check_setup(rig: Rig, sc: Scenario, *, rig_where: str, scenario_where: str) -> None:
+    """A rig and a scenario that must agree before anything runs; a ConfigError names a
+    key of each (and its file).
+
+    - the interlock lies above the scenario's envelope and its references: a design
+      meant to run there would trip it;
+    - the initial state is physically possible (no kiln below 0 K) and below the
+      interlock (the plant would start latched)."""
+    thr = rig.emulator.interlock_dT_K
+    ilk = f"{rig_where}: key 'emulator.interlock_dT_K' ({thr:g} K)"
+    if sc.envelope is not None:
+        for ch in ("dT1", "dT2"):
+            top = getattr(sc.envelope, ch)[1]
+            if not top < thr:
+                raise ConfigError(
+                    f"{scenario_where}: key 'envelope.{ch}' reaches {top:g} K, not below {ilk}: "
+                    "the design's envelope must lie below the over-temperature interlock"
+                )
+    for i, ref in enumerate(sc.references):
+        if not ref.value < thr:
+            raise ConfigError(
+                f"{scenario_where}: key 'references.{i}.value' ({ref.value:g} K) is not "
+                f"below {ilk}: following it would trip the interlock"
+            )
+    floor = ABSOLUTE_ZERO_C - sc.plant.kiln.Tamb_C
+    for ch in ("dT1", "dT2"):
+        v = getattr(sc.initial, ch)
+        if not v > floor:
+            raise ConfigError(
+                f"{scenario_where}: key 'initial.{ch}' ({v:g} K above ambient) is at or below "
+                f"0 K with key 'plant.kiln.Tamb_C' = {sc.plant.kiln.Tamb_C:g} °C "
+                f"(it must exceed {floor:g} K)"
+            )
+        if not v < thr:
+            raise ConfigError(
+                f"{scenario_where}: key 'initial.{ch}' ({v:g} K) is not below {ilk}: "
+                "the plant would start latched in its interlock"
+            )
 
 
 def resolve_scenario(name_or_path: str) -> Path:

@@ -70,6 +70,8 @@ REQUIRED_SIGNALS: dict[str, dict[str, int]] = {
     "CtrlSliding": {"s1": 24, "s2": 24},
     "SetPoints": {"Override": 4, "dT1_ref": 24, "dT2_ref": 24},
     "PlantCommand": {"Command": 8},
+    "SetPointsAuth": {"MessageLink": 4, "FreshnessValue": 16, "Authenticator": 32},
+    "PlantCommandAuth": {"MessageLink": 4, "FreshnessValue": 16, "Authenticator": 32},
 }
 
 

@@ -1,6 +1,9 @@
 """End-to-end protection of our CAN frames: AUTOSAR E2E Profile 1, variant 1A.
 
-Pure functions and a small state machine; no I/O.
+Pure functions and a small state machine; no I/O.  The daemons' receivers check
+their peers' cyclic frames with the full receive side of :mod:`hil.protocol.e2e_sm`
+(Profile 1 check with SyncCounter, arrival time, the E2E state machine); the
+:class:`CounterMonitor` here is the plain counter check the other receivers use.
 
 Layout (every frame of ``dbc/kiln_hil.dbc``, whose ``E2E_*`` message attributes say
 so): CRC offset 0 (byte 0 is the CRC), counter offset 8 (the low nibble of byte 1),
@@ -21,7 +24,7 @@ Data ID mode ``E2E_P01_DATAID_BOTH``, data length 64 bits.
 from __future__ import annotations
 
 from enum import Enum, IntEnum
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 #: Counter values run 0..COUNTER_MAX and then wrap to 0.
 COUNTER_MAX = 14
@@ -139,6 +142,17 @@ class Verdict(Enum):
     WRONG_SEQUENCE = "wrong_sequence"
     #: Not a valid counter value (15, or outside 0..15): rejected.
     INVALID = "invalid"
+    #: In sequence, but still resynchronising after a jump or repeats
+    #: (:mod:`hil.protocol.e2e_sm`): rejected.
+    SYNC = "sync"
+    #: Arrived too soon after the last frame of its ID to be the next one (a replay or a
+    #: copy sent right behind it; :mod:`hil.protocol.e2e_sm`): rejected.
+    EARLY = "early"
+    #: A good counter while the E2E state machine is not VALID (:mod:`hil.protocol.e2e_sm`):
+    #: rejected.
+    NOT_VALID = "not valid (E2E state machine INVALID)"
+    #: A good counter at start-up, before the state machine is VALID: not used, not a fault.
+    UNCONFIRMED = "unconfirmed (E2E state machine INIT)"
 
     @property
     def accepted(self) -> bool:
@@ -147,6 +161,20 @@ class Verdict(Enum):
 
 
 _ACCEPTED = frozenset({Verdict.INITIAL, Verdict.OK, Verdict.OK_SOME_LOST})
+
+
+class CounterChecker(Protocol):
+    """What a :class:`~hil.protocol.frames.FrameDecoder` checks one frame ID's counter
+    with: :class:`CounterMonitor` or :class:`hil.protocol.e2e_sm.E2EReceiver`."""
+
+    @property
+    def last(self) -> int | None: ...
+
+    def reset(self) -> None: ...
+
+    def crc_error(self) -> None: ...
+
+    def check(self, counter: int, t: float = 0.0) -> CounterCheck: ...
 
 
 class CounterCheck(NamedTuple):
@@ -187,8 +215,12 @@ class CounterMonitor:
         self._last = None
         self._allowed = self.max_delta
 
-    def check(self, counter: int) -> CounterCheck:
-        """Check a received counter and update the state."""
+    def crc_error(self) -> None:
+        """A frame of this ID failed its CRC (nothing to update here)."""
+
+    def check(self, counter: int, t: float = 0.0) -> CounterCheck:
+        """Check a received counter and update the state (``t``, the arrival time, is not
+        used here: see :class:`hil.protocol.e2e_sm.E2EReceiver`)."""
         if not 0 <= counter <= COUNTER_MAX:
             return _INVALID
         last = self._last

@@ -7,7 +7,10 @@ E2E configuration or CANoe's E2E settings ask for); the offsets and the length a
 in bits, as in AUTOSAR.  :func:`check_p01` refuses, at load, any frame whose
 attributes describe something other than what the fast path implements: Profile 1,
 variant 1A (CRC offset 0, counter offset 8, Data ID mode BOTH, 64 data bits, counter
-0..14).
+0..14).  Of the receiver's parameters the DBC carries MaxDeltaCounterInit (per
+message, as ``E2E_P01ConfigType`` has it); the others (MaxNoNewOrRepeatedData,
+SyncCounterInit, the state machine's window) are the receiving node's policy and live
+in the rig file's ``[e2e]`` (:mod:`hil.protocol.e2e_sm`, docs/can.md).
 """
 
 from __future__ import annotations

@@ -14,7 +14,14 @@ from typing import Any, NamedTuple
 import can
 
 from hil.errors import BadCounter, BadCrc, BadLength, FrameError, OutOfRange, UnknownFrame
-from hil.protocol.e2e import COUNTER_MAX, CRC_TABLE, CounterMonitor, Verdict, next_counter
+from hil.protocol.e2e import (
+    COUNTER_MAX,
+    CRC_TABLE,
+    CounterChecker,
+    CounterMonitor,
+    Verdict,
+    next_counter,
+)
 from hil.protocol.plan import (
     FRAME_LENGTH,
     FramePlan,
@@ -27,6 +34,11 @@ from hil.protocol.plan import (
 
 class NotReceived(UnknownFrame):
     """A frame of the DBC that this decoder was not built to receive (not a fault)."""
+
+
+class Unconfirmed(NotReceived):
+    """A good frame the E2E state machine has not confirmed yet (its start-up: not a
+    fault, and not used)."""
 
 
 class Decoded(NamedTuple):
@@ -167,10 +179,17 @@ class FrameDecoder:
         each frame's own (its plan's, from the DBC)."""
         self._plans = dict(plans)
         self._known = dict(known or {})
-        self._monitors = {
+        self._monitors: dict[int, CounterChecker] = {
             fid: CounterMonitor(p.max_delta if max_delta is None else max_delta)
             for fid, p in self._plans.items()
         }
+
+    def use_checker(self, frame_id: int, checker: CounterChecker) -> None:
+        """Check ``frame_id``'s counter with ``checker`` (e.g. an
+        :class:`hil.protocol.e2e_sm.E2EReceiver`) instead of a plain CounterMonitor."""
+        if frame_id not in self._monitors:
+            raise KeyError(f"0x{frame_id:03X} is not a frame this decoder receives")
+        self._monitors[frame_id] = checker
 
     @property
     def frame_ids(self) -> frozenset[int]:
@@ -195,18 +214,19 @@ class FrameDecoder:
         for b in data[1:]:
             crc = CRC_TABLE[crc ^ b]
         if crc != data[0]:
+            self._monitors[plan.frame_id].crc_error()
             raise BadCrc(
                 f"{plan.name} (0x{plan.frame_id:03X}): CRC 0x{data[0]:02X}, expected 0x{crc:02X}"
             )
         counter = (word >> 8) & 0xF
         monitor = self._monitors[plan.frame_id]
-        check = monitor.check(counter)
+        check = monitor.check(counter, msg.timestamp)
         if not check.accepted:
             last = monitor.last
-            raise BadCounter(
-                f"{plan.name} (0x{plan.frame_id:03X}): counter {counter} "
-                f"after {last}: {check.verdict.value}"
-            )
+            text = f"{plan.name} (0x{plan.frame_id:03X}): counter {counter} after {last}"
+            if check.verdict in (Verdict.INITIAL, Verdict.UNCONFIRMED):
+                raise Unconfirmed(f"{text}: {check.verdict.value}")
+            raise BadCounter(f"{text}: {check.verdict.value}")
         values: dict[str, SignalValue] = {}
         for name, shift, mask, sign_bit, lo, hi, table, scale, offset, identity in plan.unpack:
             raw = (word >> shift) & mask

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.recording.review import CONTROLLER, PLANT, Traces
+from hil.recording.review import CONTROLLER, PLANT, REFERENCE, Traces
 
 #: Offline trace name -> entity path of the recording.
 ENTITIES: dict[str, str] = {
@@ -37,6 +37,16 @@ ENTITIES: dict[str, str] = {
 }
 
 
+#: Without the built-in controller's telemetry: the references reviewed from the
+#: scenario, the commands the plant applied.
+FROM_BUS_AND_PLANT: dict[str, str] = {
+    "u1": PLANT + "Tf1_cmd",
+    "u2": PLANT + "Tf2_cmd",
+    "r1": REFERENCE + "ref1",
+    "r2": REFERENCE + "ref2",
+}
+
+
 def run_traces(traces: Traces) -> dict[str, NDArray[np.float64]]:
     """``traces`` (:func:`hil.recording.review.load_traces`, which keeps the controlled
     window) renamed; ``t`` from the window's first sample.  Entities the recording
@@ -45,6 +55,8 @@ def run_traces(traces: Traces) -> dict[str, NDArray[np.float64]]:
     out: dict[str, NDArray[np.float64]] = {"t": t - t[0] if t.size else t}
     for name, entity in ENTITIES.items():
         y = traces.get(entity)
+        if y is None and name in FROM_BUS_AND_PLANT:  # another controller: no telemetry
+            y = traces.get(FROM_BUS_AND_PLANT[name])
         if y is not None:
             out[name] = np.asarray(y, dtype=float)
     return out

@@ -192,3 +192,35 @@ def map_figure(maps: FeasibilityMaps, *, title: str = "") -> Any:
 def plot_feasibility_map(maps: FeasibilityMaps, path: Path, *, title: str = "") -> Path:
     """:func:`map_figure` written as PNG to ``path``."""
     return st.save(map_figure(maps, title=title), path, dpi=80)
+
+
+def closed_loop_map_figure(dm: Any, *, title: str = "") -> Any:
+    """The design map of ``hil analyze --map --map-sweep N`` (a
+    :class:`hil.analysis.robustness.DesignMap`): over (cmin, cmax), the fraction of the
+    closed-loop variants (true c over each point's range) that meet the Set II claim,
+    and the fraction that diverge, with eq. 72's cmax = 3 cmin."""
+    plt = st.pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), layout="constrained")
+    for a, z, label, cmap in (
+        (axes[0], dm.met, "variants meeting the Set II claim (%)", "RdYlGn"),
+        (axes[1], dm.diverged, "variants diverged (%)", "RdYlGn_r"),
+    ):
+        im = a.pcolormesh(dm.cmin, dm.cmax, 100 * z, shading="nearest", cmap=cmap, vmin=0, vmax=100)
+        fig.colorbar(im, ax=a, label=label)
+        a.plot(dm.cmin, 3.0 * dm.cmin, "k--", lw=1.5, label="cmax = 3 cmin (eq. 72)")
+        a.plot(*dm.design, "b*", ms=14, label=f"design [{dm.design[0]:g}, {dm.design[1]:g}]")
+        a.set_xlim(dm.cmin[0], dm.cmin[-1])
+        a.set_ylim(dm.cmax[0], dm.cmax[-1])
+        a.set_xlabel("cmin (J/(kg K))")
+        a.set_ylabel("cmax (J/(kg K))")
+        st.legend(a, [(h, h.get_label()) for h in a.lines], loc="lower right")
+    fig.suptitle(
+        title or f"closed loop at each design, {dm.per_point} true c per point over its range",
+        fontsize=11,
+    )
+    return fig
+
+
+def plot_closed_loop_map(dm: Any, path: Path, *, title: str = "") -> Path:
+    """:func:`closed_loop_map_figure` written as PNG to ``path``."""
+    return st.save(closed_loop_map_figure(dm, title=title), path, dpi=80)

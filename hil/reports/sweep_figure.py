@@ -184,3 +184,67 @@ def sweep_figure(sw: Sweep, *, title: str = "") -> Any:
 def plot_sweep(sw: Sweep, path: Path, *, title: str = "") -> Path:
     """:func:`sweep_figure` written as PNG to ``path``."""
     return st.save(sweep_figure(sw, title=title), path, dpi=85)
+
+
+#: Axis labels of the robustness figure's parameters (name -> label, scale to the unit).
+PARAM_LABELS = {
+    "c": ("true c (J/(kg K))", 1.0),
+    "tau_a1": ("actuator lag τa1 (s)", 1.0),
+    "tau_a2": ("actuator lag τa2 (s)", 1.0),
+    "delay": ("transport delay (s)", 1.0),
+    "noise": ("sensor noise σ (K)", 1.0),
+    "p_max1": ("heat limit Tf1 (kW)", 1e-3),
+    "p_max2": ("heat limit Tf2 (kW)", 1e-3),
+}
+
+
+def robustness_figure(st_: Any, *, title: str = "") -> Any:
+    """The robustness study's figure: the fraction of variants failing the claim over
+    each parameter's range (one panel each, largest effect first), and over the joint
+    grid of the two parameters with the largest effect.  ``st_`` is a
+    :class:`hil.analysis.robustness.Study`."""
+    plt = st.pyplot()
+    margs = st_.marginals
+    panels = len(margs) + (1 if st_.joint is not None else 0)
+    ncol = min(4, panels)
+    nrow = -(-panels // ncol)
+    fig, axes = plt.subplots(
+        nrow, ncol, figsize=(3.9 * ncol + 0.6, 3.4 * nrow + 0.4), layout="constrained"
+    )
+    axes = np.atleast_1d(axes).ravel()
+    for ax in axes[panels:]:
+        ax.set_visible(False)
+    for ax, m in zip(axes, margs, strict=False):
+        label, scale = PARAM_LABELS.get(m.name, (m.name, 1.0))
+        mid = 0.5 * (m.edges[:-1] + m.edges[1:]) * scale
+        width = (m.edges[1] - m.edges[0]) * scale
+        ax.bar(mid, 100 * np.nan_to_num(m.fail), width=0.9 * width, color=st.KILN_COLOURS[1])
+        ax.set_xlabel(label)
+        ax.set_ylabel("variants failing the claim (%)")
+        ax.set_ylim(0, 100)
+        ax.set_title(f"{m.name}: {100 * m.spread:.0f} points across the range", fontsize=9)
+    if st_.joint is not None:
+        ax = axes[len(margs)]
+        a, b = margs[0], margs[1]
+        la, sa = PARAM_LABELS.get(a.name, (a.name, 1.0))
+        lb, sb = PARAM_LABELS.get(b.name, (b.name, 1.0))
+        im = ax.pcolormesh(
+            b.edges * sb, a.edges * sa, 100 * st_.joint, cmap="viridis_r", vmin=0, vmax=100
+        )
+        fig.colorbar(im, ax=ax, label="failing (%)")
+        ax.set_xlabel(lb)
+        ax.set_ylabel(la)
+        ax.set_title(f"{a.name} × {b.name}", fontsize=9)
+    n = st_.met.size
+    fig.suptitle(
+        title
+        or f"Set II claim (max |ΔT2 − ref2| < {st_.claim_K:g} K) met by "
+        f"{st_.met_fraction:.1%} of {n} variants",
+        fontsize=11,
+    )
+    return fig
+
+
+def plot_robustness(st_: Any, path: Path, *, title: str = "") -> Path:
+    """:func:`robustness_figure` written as PNG to ``path``."""
+    return st.save(robustness_figure(st_, title=title), path, dpi=85)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import logging
+import os
+import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -81,3 +84,71 @@ def scenario_path(name_or_path: str) -> Path:
     from hil.config.schema import resolve_scenario
 
     return resolve_scenario(name_or_path).resolve()
+
+
+#: The environment every controller process ``hil up`` starts gets (the built-in one
+#: too): all a controller of the user's needs besides the DBC (docs/controllers.md).
+CONTROLLER_ENV = (
+    "KILN_HIL_CHANNEL",
+    "KILN_HIL_INTERFACE",
+    "KILN_HIL_SPEED",
+    "KILN_HIL_SCENARIO",
+    "KILN_HIL_DBC",
+    "KILN_HIL_RIG",
+    "KILN_HIL_DURATION_S",
+    "KILN_HIL_READY_FILE",
+)
+
+
+def controller_env(
+    *,
+    channel: str,
+    interface: str,
+    speed: float,
+    scenario: Path,
+    dbc: Path,
+    rig_file: Path,
+    duration: float | None,
+    ready_file: Path,
+) -> dict[str, str]:
+    """This process's environment plus the ``KILN_HIL_*`` variables of a controller."""
+    env = {
+        **os.environ,
+        "KILN_HIL_CHANNEL": channel,
+        "KILN_HIL_INTERFACE": interface,
+        "KILN_HIL_SPEED": f"{speed:g}",
+        "KILN_HIL_SCENARIO": str(scenario.resolve()),
+        "KILN_HIL_DBC": str(dbc.resolve()),
+        "KILN_HIL_RIG": str(rig_file.resolve()),
+        "KILN_HIL_READY_FILE": str(ready_file.resolve()),
+    }
+    if duration is not None:
+        env["KILN_HIL_DURATION_S"] = f"{duration:g}"
+    else:
+        env.pop("KILN_HIL_DURATION_S", None)
+    return env
+
+
+def controller_cmd_argv(cmd: str) -> list[str]:
+    """``--controller-cmd``'s command line split as a shell would, its program found (a
+    path, or a name on PATH); a ConfigError naming the command otherwise."""
+    from hil.errors import ConfigError
+
+    try:
+        argv = shlex.split(cmd)
+    except ValueError as exc:
+        raise ConfigError(f"--controller-cmd {cmd!r}: {exc}") from None
+    if not argv:
+        raise ConfigError("--controller-cmd: empty command")
+    prog = argv[0]
+    if os.sep in prog:
+        p = Path(prog)
+        if not p.is_file():
+            raise ConfigError(f"--controller-cmd {cmd!r}: no program {prog} (no such file)")
+        if not os.access(p, os.X_OK):
+            raise ConfigError(f"--controller-cmd {cmd!r}: {prog} is not executable")
+        return [os.path.abspath(p), *argv[1:]]  # not resolved: a venv's python is a link
+    found = shutil.which(prog)
+    if found is None:
+        raise ConfigError(f"--controller-cmd {cmd!r}: no program {prog!r} on PATH")
+    return [found, *argv[1:]]

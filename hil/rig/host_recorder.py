@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 from hil.config.schema import ZENOH_CONFIG_ENV, Rig, zenoh_config_path
 from hil.errors import EXIT_FAILED, ConfigError
-from hil.rig.report import UpResult, review_into
+from hil.rig.report import UpResult, recorder_problems, review_into, write_report
 from hil.rig.supervisor import Child, ChildFailed, Supervisor, describe_exit
 from hil.runtime.memory import MemoryLog
 from hil.telemetry.session import relocated_config, write_relocated_config
@@ -65,19 +65,22 @@ def run(
     run_dir: Path,
     recorder_argv: list[str],
     fallback: Callable[[], int] | None = None,
+    grace: float | None = None,
 ) -> UpResult:
     """Run ``inner`` (``hil up`` for the guest) in the sandbox with the recorder
     (``recorder_argv`` less its Zenoh config) here; how the run ended.
 
     Where the link cannot be made after all (say, root without CAP_NET_ADMIN), the
     run is ``fallback()`` if given (the recorder in the guest), else a SandboxError.
+    ``grace``: wall s the guest's ``hil up`` has to stop after a signal (its children's
+    graces, one after another) before the guest is killed.
     """
     from hil.errors import SandboxError
     from hil.rig import sandbox
     from hil.rig.cpu import guest_cpu
     from hil.rig.hostlink import host_link
     from hil.runtime.memory import WARM_S
-    from hil.runtime.process import StopFlag, write_atomic
+    from hil.runtime.process import StopFlag
 
     run_dir.mkdir(parents=True, exist_ok=True)
     assert args.record is not None, "a host recorder has something to record"
@@ -136,6 +139,7 @@ def run(
                 timeout=None,
                 cpu=cpu,
                 link=link,
+                grace=sandbox.GRACE_S if grace is None else grace,
             )
         except (ChildFailed, SandboxError) as exc:  # the guest's own failure included
             failure = str(exc)
@@ -154,11 +158,23 @@ def run(
     report["recorder_where"] = f"host, over {link.host} <-> {link.guest}"
     if code is not None:  # stopped here, after the guest's children
         report.setdefault("exit_codes", {})["recorder"] = code
-    write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str) + "\n")
+    _judge_recorder(report, run_dir, code)
+    write_report(run_dir / "report.json", report)
     if rec.exists():
         reviewed = review_into(report, rec, review=not args.no_review)
         failure = failure or reviewed
     return UpResult((rc or stop.exit_code or EXIT_FAILED) if failure else rc, report, failure)
+
+
+def _judge_recorder(report: dict[str, Any], run_dir: Path, code: int | None) -> None:
+    """The host recorder's exit status and tally into the guest's verdict on the run."""
+    from hil.runtime.events import read_events
+
+    problems = recorder_problems(code, read_events(run_dir / "recorder.events.jsonl"))
+    v = report.get("validity")
+    if problems and isinstance(v, dict):
+        v["verdict"] = "INVALID"
+        v["reasons"] = [*(v.get("reasons") or []), *problems]
 
 
 def _merge_report(run_dir: Path, mem: MemoryLog, *, warm_s: float) -> dict[str, Any]:

@@ -180,6 +180,8 @@ class Injector:
     def _spawn_standby(self, name: str) -> None:
         n = self.restarts.get(name, 0) + 1
         old = self.children[name]
+        if not getattr(old, "standby", True):  # not a hil process: started afresh at the end
+            return
         argv = [a for a in old.argv if a not in ("--standby", "--live")]
         for flag in ("--out", "--log"):  # the recorder's and the tap's file: its own
             if flag in argv:
@@ -224,10 +226,23 @@ class Injector:
     def _end(self, f: Any) -> None:
         if f.kind in PROCESS_KINDS:
             name = f.kind.removeprefix("kill_")
-            child = self.standby[name].pop(0)
+            pending = self.standby.get(name)
+            t0 = time.monotonic()
+            if not pending:  # a controller of the user's: the same command again
+                old = self.children[name]
+                fresh = _Replacement(
+                    name, list(old.argv), self.run_dir, n=self.restarts.get(name, 0) + 1
+                )
+                fresh.env, fresh.standby = old.env, False  # type: ignore[attr-defined]
+                self.restarts[name] = self.restarts.get(name, 0) + 1
+                self.sup.spawn(fresh)
+                self.children[name] = fresh
+                self.restart_wall[name] = time.monotonic() - t0
+                log.info("%s restarted afresh: %s", name, " ".join(fresh.argv))
+                return
+            child = pending.pop(0)
             self.restarts[name] = self.restarts.get(name, 0) + 1
             child.ready_file.unlink(missing_ok=True)  # the first one's
-            t0 = time.monotonic()
             self._release(child)
             self.sup.wait_ready(child, ready_timeout=self.ready_timeout)
             self.children[name] = child

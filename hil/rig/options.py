@@ -7,6 +7,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+#: The controllers ``hil up`` can start (``--controller``; ``--controller-cmd``: any).
+CONTROLLER_KINDS = ("builtin", "embedded", "none")
 #: Default speed-ups: the sandbox's guest has a single emulated CPU.
 SANDBOX_SPEED = 2.0
 NATIVE_SPEED = 10.0
@@ -33,10 +35,20 @@ class UpOptions:
     json: bool = False
     no_review: bool = False
     fault: list[str] = field(default_factory=list)
+    #: Who controls the plant: ``builtin`` (``hil controller``), ``embedded`` (the C
+    #: reference controller), ``none`` (a node started by hand, an ECU), or with
+    #: ``controller_cmd`` the user's own program.
+    controller: str = "builtin"
+    controller_cmd: str | None = None
     #: The command line that started this run (to start the same run in the sandbox).
     argv: list[str] = field(default_factory=list)
     #: Every fault of the run (the scenario's and ``fault``), parsed: set on validation.
     faults: list[Any] = field(default_factory=list)
+
+    @property
+    def controller_kind(self) -> str:
+        """``builtin``, ``embedded``, ``none`` or ``cmd`` (``controller_cmd`` given)."""
+        return "cmd" if self.controller_cmd is not None else self.controller
 
     @classmethod
     def from_namespace(cls, args: argparse.Namespace, argv: list[str]) -> UpOptions:

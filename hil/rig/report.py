@@ -1,11 +1,22 @@
-"""A ``hil up`` run's report: the review of its recording, and its text form."""
+"""A ``hil up`` run's report: its validity, the review of its recording, its text form.
+
+:func:`judge_run` adds the run's verdict (:mod:`hil.runtime.validity`: VALID, or
+INVALID with the reasons) from the daemons' summaries and events, the faults injected
+and the recorder's exit status and tallies; :func:`exit_status` turns it into the exit
+status.  :func:`write_report` writes ``report.json`` so that it survives a crash: a
+temporary file, synced, renamed, and the directory synced.
+"""
 
 from __future__ import annotations
 
 import json
+import os
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from hil.errors import EXIT_FAILED, EXIT_INVALID, EXIT_OK
 
 
 @dataclass
@@ -18,7 +29,128 @@ class UpResult:
     failure: str | None = None
 
 
-def review_into(report: dict[str, Any], rec: Path, *, review: bool) -> str | None:
+def write_report(path: Path, report: Mapping[str, Any]) -> None:
+    """``report`` as JSON at ``path``, durable: a temporary file, synced, renamed."""
+    from hil.recording.rrd import fsync_dir
+
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        with tmp.open("w") as fh:
+            fh.write(json.dumps(report, indent=2, default=str) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def recorder_problems(code: int | None, events: Iterable[Mapping[str, Any]] = ()) -> list[str]:
+    """What the recorder's exit status and its closing tally (the ``recorder`` event)
+    say went wrong with the recording: empty when nothing did."""
+    from hil.rig.supervisor import describe_exit
+
+    out: list[str] = []
+    tally = next((e for e in reversed(list(events)) if e.get("event") == "recorder"), None)
+    if tally is not None:
+        for key, what in (
+            ("lost", "samples lost"),
+            ("sink_errors", "write errors on the recording (a full disk?)"),
+            ("malformed", "malformed samples"),
+        ):
+            n = tally.get(key)
+            if isinstance(n, int) and n > 0:
+                out.append(f"the recorder counted {n} {what}")
+    if code is not None and code != 0:
+        out.append(
+            f"the recorder {describe_exit(code)}"
+            + ("" if tally is not None else ", without its closing tally")
+        )
+    return out
+
+
+def judge_run(
+    report: dict[str, Any],
+    run_dir: Path,
+    *,
+    bounds: object,
+    faults: Iterable[object] = (),
+    duration: float | None = None,
+    early: Iterable[str] = (),
+) -> dict[str, Any]:
+    """Add ``validity`` (:func:`hil.runtime.validity.judge`) to ``report`` and return it:
+    the daemons' skipped cycles, the controller's stale episodes and the plant's watchdog
+    trips outside the faults' windows, the recorder's status and tallies, and ``early``:
+    why the run was stopped in its first seconds (:mod:`hil.rig.pace`)."""
+    from hil.runtime.events import read_events
+    from hil.runtime.validity import Bounds, judge
+
+    loops: dict[str, tuple[int, int]] = {}
+    for name in ("emulator", "controller"):
+        summary = report.get(name)
+        if isinstance(summary, dict) and isinstance(summary.get("cycles"), int):
+            loops[name] = (int(summary["cycles"]), int(summary.get("overruns") or 0))
+    ctl = report.get("controller") if isinstance(report.get("controller"), dict) else {}
+    t0 = ctl.get("t0") if isinstance(ctl, dict) else None
+    if t0 is None and isinstance(report.get("emulator"), dict):
+        t0 = report["emulator"].get("control_start")  # no controller summary: the plant's
+    windows: list[tuple[float, float]] = []
+    if isinstance(t0, (int, float)):
+        for f in faults:
+            start = float(getattr(f, "start_s", 0.0))
+            windows.append((t0 + start, t0 + start + float(getattr(f, "duration_s", 0.0))))
+    stale = [
+        e.get("t")
+        for e in read_events(run_dir / "controller.events.jsonl", event="state")
+        if e.get("to") == "SAFE" and e.get("fault") == "SENSOR_STALE"
+    ]
+    trips = [
+        e.get("t") for e in read_events(run_dir / "emulator.events.jsonl", event="watchdog_trip")
+    ]
+    control_end = t0 + duration if isinstance(t0, (int, float)) and duration else None
+    rec: list[str] = []
+    codes = report.get("exit_codes") or {}
+    if "recorder" in codes:
+        rec_events = read_events(run_dir / "recorder.events.jsonl")
+        rec = recorder_problems(codes.get("recorder"), rec_events)
+    extra = [*early, *rec]
+    verdict = judge(
+        loops=loops,
+        stale_at=stale,
+        trips_at=trips,
+        fault_windows=windows,
+        control_end=control_end,
+        bounds=Bounds.of(bounds),
+        extra=extra,
+    )
+    report["validity"] = {**verdict.as_dict(), "recorder": rec}
+    return report["validity"]
+
+
+def exit_status(
+    failure: str | None, report: Mapping[str, Any] | None, *, signal_code: int | None = None
+) -> int:
+    """0; the signal's status (130/143) or 5 for a failed run; 6 for an INVALID one."""
+    if failure:
+        return signal_code or EXIT_FAILED
+    v = (report or {}).get("validity")
+    if isinstance(v, dict) and v.get("verdict") == "INVALID":
+        return EXIT_INVALID
+    return EXIT_OK
+
+
+def invalid_reasons(report: Mapping[str, Any] | None) -> list[str]:
+    """The reasons of an INVALID verdict (empty for a VALID run or none judged)."""
+    v = (report or {}).get("validity")
+    if isinstance(v, dict) and v.get("verdict") == "INVALID":
+        return [str(r) for r in v.get("reasons") or []]
+    return []
+
+
+def review_into(
+    report: dict[str, Any], rec: Path, *, review: bool, scenario: Any = None
+) -> str | None:
     """Put the recording (and with ``review``, ``hil review``'s metrics of it) into
     ``report``; the failure, if the review failed."""
     from hil.errors import HilError
@@ -28,7 +160,7 @@ def review_into(report: dict[str, Any], rec: Path, *, review: bool) -> str | Non
     if not review:
         return None
     try:
-        report["metrics"] = review_recording(rec)
+        report["metrics"] = review_recording(rec, scenario)
     except HilError as exc:
         return f"review of {rec} failed: {exc}"
     return None
@@ -41,6 +173,12 @@ def render_report(report: dict[str, Any], *, as_json: bool) -> str:
     from hil.reports.tables import metrics_table
 
     lines: list[str] = []
+    v = report.get("validity")
+    if isinstance(v, dict):
+        why = "; ".join(str(r) for r in v.get("reasons") or [])
+        lines.append(
+            f"run {v.get('verdict')}" + (f": {why} -- its figures do not count" if why else "")
+        )
     m = report.get("metrics")
     if isinstance(m, dict):
         lines.append(
@@ -57,6 +195,13 @@ def render_report(report: dict[str, Any], *, as_json: bool) -> str:
             f"lateness p99 {1e6 * (c.get('lateness_p99') or 0):.0f} us, "
             f"sensor-to-command p99 {1e6 * (c.get('latency_p99') or 0):.0f} us"
         )
+    w = report.get("wire")
+    if isinstance(w, dict):
+        from hil.recording.review import timing_rows
+
+        own = c if isinstance(c, dict) else None
+        for k, v in timing_rows({"wire": w, "controller_timing": own}):
+            lines.append(f"  {k}: {v}")
     mem = report.get("memory")
     if isinstance(mem, dict) and mem:
         parts = [

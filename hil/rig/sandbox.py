@@ -27,7 +27,9 @@ How one run works:
 * The payload's exit status, not the guest's, is returned.  SIGINT/SIGTERM to the
   host process are forwarded to the payload; if it does not exit within a grace
   period, or on a second signal, the guest is killed.  No UML process outlives
-  the call.
+  the call, nor the caller: UML gets SIGTERM when its parent dies (its own handler
+  then kills its helper processes and the guest with them), so a SIGKILLed
+  ``hil up`` leaves no guest running its rig.
 """
 
 from __future__ import annotations
@@ -54,10 +56,13 @@ from hil.rig.cpu import guest_cpu
 from hil.rig.guest import GuestPlan, check_command, payload_env, render_init, run_dir_base
 from hil.rig.hostlink import HostLink
 from hil.rig.uml import OPTIONAL_MODULES, REQUIRED_MODULES, find_uml, modules_dir
+from hil.runtime.pdeath import preexec
 
 log = logging.getLogger(__name__)
 
 POLL_S = 0.05
+#: Wall s a payload has after SIGINT/SIGTERM before the guest is killed, unless the
+#: caller gives its own (``hil up`` gives the time its own shutdown takes).
 GRACE_S = 10.0
 KILL_WAIT_S = 5.0
 LOG_TAIL_LINES = 30
@@ -165,6 +170,7 @@ def _supervise(
     tails: list[_Tail],
     deadline: float | None,
     signals: _Signals,
+    grace: float = GRACE_S,
 ) -> str | None:
     """Pump output until UML exits; return why it was stopped early, or None."""
     forwarded = 0
@@ -180,9 +186,9 @@ def _supervise(
             (run_dir / "stop").write_text(sig.name.removeprefix("SIG"))
             log.info("forwarding %s to the sandbox payload", sig.name)
             forwarded = len(signals.received)
-            grace_until = now + GRACE_S
+            grace_until = now + grace
         if grace_until is not None and now > grace_until:
-            return f"payload did not exit within {GRACE_S:g} s of {signals.received[0].name}"
+            return f"payload did not exit within {grace:g} s of {signals.received[0].name}"
         if deadline is not None and now > deadline:
             return "timeout"
         time.sleep(POLL_S)
@@ -200,6 +206,7 @@ def run_in_sandbox(
     uml: str | Path | None = None,
     cpu: int | None = None,
     link: HostLink | None = None,
+    grace: float = GRACE_S,
 ) -> int:
     """Run ``cmd`` inside a UML guest with vcan ``channels`` up; return its exit status.
 
@@ -211,7 +218,9 @@ def run_in_sandbox(
     ``KILN_HIL_REQUIRE_VCAN=1``.  The payload's stdout/stderr stream live to
     ``sys.stdout``/``sys.stderr``.  ``timeout`` (seconds, boot included) kills the
     guest and raises :class:`SandboxError`, as does a guest that dies without
-    reporting a status.
+    reporting a status.  ``grace``: wall s the payload has to exit after a forwarded
+    SIGINT/SIGTERM before the guest is killed (a payload that stops children one after
+    another, each with a grace of its own, needs their sum).
     """
     binary = find_uml(uml)
     kernel = modules_dir(binary)
@@ -231,7 +240,7 @@ def run_in_sandbox(
             cmd=tuple(cmd),
             eth0=None if link is None else f"{link.guest}/{link.prefix}",
         )
-        return _boot(binary, plan, mem=mem, timeout=timeout, cpu=pin, link=link)
+        return _boot(binary, plan, mem=mem, timeout=timeout, cpu=pin, link=link, grace=grace)
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
 
@@ -244,6 +253,7 @@ def _boot(
     timeout: float | None,
     cpu: int | None = None,
     link: HostLink | None = None,
+    grace: float = GRACE_S,
 ) -> int:
     run_dir = plan.run_dir
     init = run_dir / "init.sh"
@@ -262,10 +272,13 @@ def _boot(
             stdout=log_file,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            preexec_fn=None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu})),
+            preexec_fn=preexec(
+                signal.SIGTERM,
+                then=None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu})),
+            ),
         )
         try:
-            stopped = _supervise(proc, run_dir, tails, deadline, signals)
+            stopped = _supervise(proc, run_dir, tails, deadline, signals, grace)
         finally:
             _stop_uml(proc)
             for tail in tails:

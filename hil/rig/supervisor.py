@@ -5,6 +5,11 @@ waits for it (or for the child's death, or a timeout).  ``watch`` returns as
 soon as any child exits; ``stop_all`` sends SIGTERM to every child still
 running, waits a grace period and then kills stragglers.  A child's output
 goes to its own log file in the run directory; the tail is quoted when it dies.
+
+Every child dies with the supervisor (:mod:`hil.runtime.pdeath`): a ``hil up`` that is
+SIGKILLed leaves no emulator broadcasting on the bus and no recorder holding its port.
+The child gets SIGTERM, so that it still ends cleanly (the controller's last SAFE
+frame, the emulator's trace, the recorder's file).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hil.errors import HilError
+from hil.runtime.pdeath import preexec
 
 log = logging.getLogger("hil.up")
 
@@ -71,6 +77,13 @@ def describe_exit(rc: int) -> str:
     return f"exited with status {rc}"
 
 
+def shutdown_budget(children: int, grace: float, *, after: float = 30.0) -> float:
+    """Wall s a supervisor may take to stop ``children`` one after another, each given
+    ``grace``, plus ``after`` for what follows (its report, the recording's review):
+    what a caller must wait before it kills the supervisor's guest."""
+    return children * grace + after
+
+
 class Supervisor:
     def __init__(
         self, run_dir: Path, *, grace: float = 8.0, stop: Callable[[], bool] = lambda: False
@@ -85,6 +98,8 @@ class Supervisor:
         child.ready_file.unlink(missing_ok=True)
         fh = child.log_file.open("wb")
         nice = child.nice
+        # Started from the main thread, so that the parent-death signal fires when the
+        # supervisor's process dies, not when some worker thread ends.
         child.proc = subprocess.Popen(
             list(child.argv),
             stdout=fh,
@@ -92,7 +107,7 @@ class Supervisor:
             stdin=subprocess.DEVNULL,
             env=child.env,
             start_new_session=True,
-            preexec_fn=(lambda: os.nice(nice)) if nice else None,
+            preexec_fn=preexec(signal.SIGTERM, then=(lambda: os.nice(nice)) if nice else None),
         )
         fh.close()
         child.started = time.monotonic()

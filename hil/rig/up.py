@@ -22,10 +22,12 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hil.errors import EXIT_FAILED, EXIT_OK
 from hil.faults.spec import SUPERVISOR_KINDS
+from hil.recording.rrd import partial_path
 from hil.reports.progress import SimProgress
 from hil.rig.commands import (
+    controller_cmd_argv,
+    controller_env,
     default_run_dir,
     python_cli,
     record_footer,
@@ -35,9 +37,11 @@ from hil.rig.commands import (
 )
 from hil.rig.injector import Injector
 from hil.rig.options import NATIVE_SPEED, SANDBOX_SPEED, UpOptions
-from hil.rig.report import UpResult, review_into
-from hil.rig.supervisor import Child, ChildFailed, Supervisor, describe_exit
+from hil.rig.pace import AUTO, PaceCheck, check_auto, probe_speed, start_check
+from hil.rig.report import UpResult, exit_status, judge_run, review_into, write_report
+from hil.rig.supervisor import Child, ChildFailed, Supervisor, describe_exit, shutdown_budget
 from hil.rig.validate import bus_mode, validate
+from hil.runtime.events import read_events
 from hil.runtime.host import in_guest
 from hil.runtime.process import TELEMETRY_NICE, StopFlag, write_atomic
 
@@ -53,16 +57,45 @@ STOP_GRACE_S = 20.0
 #: The order the children stop in: the bus quiet before the tap logs its last frames,
 #: the recorder last so that it has every publisher's samples.
 STOP_ORDER = ("controller", "emulator", "tap", "recorder")
+#: Wall s the guest's ``hil up`` has after a signal before the sandbox kills the guest:
+#: each child's grace in turn, then the report and the review.
+GUEST_STOP_S = shutdown_budget(len(STOP_ORDER), STOP_GRACE_S)
+#: Wall s a controller that is not the built-in one (it writes no ready file unless it
+#: wants to: ``KILN_HIL_READY_FILE``) must live to count as started.
+FOREIGN_READY_S = 1.0
+#: Sim s: a controller of the user's that exits 0 this close to the end of its
+#: duration has ended the run, not failed it.
+END_SLACK_S = 1.0
 
 
 def up(opts: UpOptions) -> UpResult:
     """Validate, then run the rig here or in the sandbox; how it ended."""
+    auto = opts.speed == AUTO  # --speed auto: measured first (hil.rig.pace.probe_speed)
+    if auto:
+        opts.speed = None
     rig, sc = validate(opts)
     bus = bus_mode(opts, rig)
     if bus.mode == "sandbox" and not in_guest():
+        if auto:  # the guest measures it: its command line keeps --speed auto
+            opts.speed = SANDBOX_SPEED
         return _in_sandbox(opts, rig, sc)
     opts.speed = bus.speed  # 10x on a vcan, 1x on a real bus (load-checked) unless given
-    return RigRun(opts, rig, sc, channel=bus.channel, mode=bus.mode).run()
+    if auto:
+        check_auto(bus.interface, bus.channel)
+        opts.run_dir = opts.run_dir or default_run_dir(sc.name)
+        opts.speed = probe_speed(
+            py=python_cli(),
+            scenario=scenario_path(opts.scenario),
+            config=opts.config,
+            rig=rig,
+            channel=bus.channel,
+            interface=bus.interface,
+            default=bus.speed,
+            rate_hz=sc.design.rate_hz,
+            run_dir=opts.run_dir,
+            force=opts.force,
+        )
+    return RigRun(opts, rig, sc, channel=bus.channel, mode=bus.mode, interface=bus.interface).run()
 
 
 def _in_sandbox(opts: UpOptions, rig: Rig, sc: Scenario) -> UpResult:
@@ -96,7 +129,7 @@ def _in_sandbox(opts: UpOptions, rig: Rig, sc: Scenario) -> UpResult:
         raise ConfigError(f"--recorder host: {why_not}")
 
     def in_guest_only() -> int:
-        return run_in_sandbox(inner, cwd=Path.cwd(), timeout=None)
+        return run_in_sandbox(inner, cwd=Path.cwd(), timeout=None, grace=GUEST_STOP_S)
 
     if why_not is not None or opts.record is None:
         if opts.record is not None:
@@ -110,16 +143,62 @@ def _in_sandbox(opts: UpOptions, rig: Rig, sc: Scenario) -> UpResult:
         run_dir=run_dir,
         recorder_argv=recorder_argv(python_cli(), opts.record.resolve(), rig, opts, run_dir),
         fallback=in_guest_only if opts.recorder == "auto" else None,
+        grace=GUEST_STOP_S,
     )
+
+
+def start_foreign(sup: Supervisor, em: Child, ct: Child, *, label: str) -> None:
+    """Start the emulator and a controller that is not the built-in one, and wait until
+    both are ready: the controller once it has lived FOREIGN_READY_S or written its
+    ready file (``KILN_HIL_READY_FILE``); a ChildFailed naming it (``label``) if it
+    cannot be started or exits before."""
+    sup.spawn(em)
+    try:
+        sup.spawn(ct)
+    except OSError as exc:
+        raise ChildFailed(f"{label} could not be started: {exc}") from None
+    deadline = ct.started + FOREIGN_READY_S
+    while time.monotonic() < deadline and not ct.ready_file.exists():
+        rc = ct.returncode
+        if rc is not None:
+            raise ChildFailed(
+                f"{label} {describe_exit(rc)} as it started; its log ({ct.log_file}):\n{ct.tail()}"
+            )
+        time.sleep(0.02)
+    if ct.returncode is None and not ct.ready_file.exists():
+        write_atomic(ct.ready_file, f"{time.time()}\n")
+    try:
+        sup.wait_ready(em, ready_timeout=READY_TIMEOUT_S)
+        sup.wait_ready(ct, ready_timeout=READY_TIMEOUT_S)
+    except ChildFailed:
+        rc = ct.returncode
+        if rc is None:
+            raise
+        raise ChildFailed(
+            f"{label} {describe_exit(rc)} as it started (before the rig was up); its log "
+            f"({ct.log_file}):\n{ct.tail()}"
+        ) from None
 
 
 class RigRun:
     """One run of the rig on a bus this process can use (native vcan, or in the guest)."""
 
-    def __init__(self, opts: UpOptions, rig: Rig, sc: Scenario, *, channel: str, mode: str) -> None:
+    def __init__(
+        self,
+        opts: UpOptions,
+        rig: Rig,
+        sc: Scenario,
+        *,
+        channel: str,
+        mode: str,
+        interface: str = "socketcan",
+    ) -> None:
         from hil.runtime.memory import MemoryLog
 
         self.opts, self.rig, self.sc, self.channel = opts, rig, sc, channel
+        self.interface = interface
+        self.kind = opts.controller_kind
+        self._t_control: float | None = None  # the plant's control start (sim s)
         # The bus as the report names it: a run inside the guest is a sandboxed run, even
         # though the guest's own ``hil up`` uses its vcan0 natively.
         self.mode = "sandbox" if in_guest() else mode
@@ -136,6 +215,15 @@ class RigRun:
         self.rec = opts.record.resolve() if opts.record and not opts.recorder_outside else None
         self.children: dict[str, Child] = {}
         self.injectors: list[Injector] = []
+        self._embedded: list[str] = []
+        if self.kind == "embedded":  # before anything starts: a build error stops it here
+            from hil.rig.embedded import embedded_argv
+
+            # The C reference controller: built if needed, its parameter file written.
+            self._embedded = embedded_argv(
+                scenario_path(opts.scenario), self.run_dir, rig=opts.config
+            )
+        self.pace: PaceCheck | None = None
 
     # ----------------------------------------------------------------- children
     def _events(self, name: str) -> list[str]:
@@ -189,6 +277,8 @@ class RigRun:
                     str(self.run_dir / "bus.log"),
                     "--rig",
                     self.rig.rig.name,
+                    "--cmd-period",
+                    repr(1.0 / self.sc.design.rate_hz),
                 ],
                 self.run_dir,
                 nice=TELEMETRY_NICE,
@@ -205,7 +295,7 @@ class RigRun:
             self.sup.start(tp, ready_timeout=READY_TIMEOUT_S)
             self.children["tap"] = tp
 
-    def _daemons(self) -> tuple[Child, Child]:
+    def _daemons(self) -> tuple[Child, Child | None]:
         common = self._daemon_args()
         em = Child("emulator", [*self.py, "emulator", *common], self.run_dir)
         em.argv = [
@@ -218,22 +308,101 @@ class RigRun:
             str(self.run_dir / "emulator-trace.npz"),
             *self._events("emulator"),
         ]
-        ct = Child(
-            "controller",
-            [*self.py, "controller", *common, "--duration", str(self.duration)],
-            self.run_dir,
-        )
-        ct.argv = [
-            *ct.argv,
-            "--ready-file",
-            str(ct.ready_file),
-            "--summary",
-            str(ct.summary_file),
-            *self._events("controller"),
-            *(["--force"] if self.opts.force else []),
-        ]
-        self.children.update(emulator=em, controller=ct)
+        self.children["emulator"] = em
+        ct = self._controller(common)
+        if ct is not None:
+            self.children["controller"] = ct
         return em, ct
+
+    def _controller(self, common: list[str]) -> Child | None:
+        """The controller process of ``--controller`` / ``--controller-cmd`` (None:
+        ``none``), with the ``KILN_HIL_*`` environment (:func:`controller_env`)."""
+        from hil.config.schema import dbc_path
+        from hil.resources import RIG_FILE
+
+        if self.kind == "none":
+            return None
+        ct = Child("controller", [], self.run_dir)
+        ct.env = controller_env(
+            channel=self.channel,
+            interface=self.interface,
+            speed=self.speed,
+            scenario=scenario_path(self.opts.scenario),
+            dbc=dbc_path(self.rig),
+            rig_file=self.opts.config or RIG_FILE,
+            duration=self.duration,
+            ready_file=ct.ready_file,
+        )
+        if self.kind == "builtin":
+            ct.argv = [
+                *self.py,
+                "controller",
+                *common,
+                "--duration",
+                str(self.duration),
+                "--ready-file",
+                str(ct.ready_file),
+                "--summary",
+                str(ct.summary_file),
+                *self._events("controller"),
+                *(["--force"] if self.opts.force else []),
+            ]
+            return ct
+        if self.kind == "embedded":
+            ct.argv = [
+                *self._embedded,
+                "--ready-file",
+                str(ct.ready_file),
+                "--summary",
+                str(ct.summary_file),
+            ]
+        else:
+            assert self.opts.controller_cmd is not None
+            ct.argv = controller_cmd_argv(self.opts.controller_cmd)
+        ct.standby = False  # type: ignore[attr-defined]  # no --standby: restarted afresh
+        return ct
+
+    @property
+    def controller_label(self) -> str:
+        """The controller as the user asked for it, for messages."""
+        if self.kind == "cmd":
+            return f"the controller (--controller-cmd {self.opts.controller_cmd!r})"
+        return f"the controller (--controller {self.kind})"
+
+    def _start_daemons(self, em: Child, ct: Child | None) -> None:
+        """Start the emulator and the controller together (either order works: the
+        plant holds until a controller runs) and wait until both are ready.  A
+        controller that is not the built-in one counts as ready once it has lived
+        FOREIGN_READY_S (or wrote its ready file); its early death names it."""
+        if ct is None or self.kind == "builtin":
+            self.sup.start_all(
+                [c for c in (em, ct) if c is not None], ready_timeout=READY_TIMEOUT_S
+            )
+            return
+        start_foreign(self.sup, em, ct, label=self.controller_label)
+
+    def _control_start(self) -> float | None:
+        """The plant's control start (sim s): its first ``mode`` event to RUNNING."""
+        if self._t_control is None:
+            for e in read_events(self.run_dir / "emulator.events.jsonl", event="mode"):
+                if e.get("to") == "RUNNING" and e.get("t") is not None:
+                    self._t_control = float(e["t"])
+                    break
+        return self._t_control
+
+    def _plant_time(self) -> float | None:
+        """The plant's sim time now, from its ready file's origin (wall s of sim 0)."""
+        try:
+            origin = float(self.children["emulator"].ready_file.read_text())
+        except (OSError, ValueError):
+            return None
+        return (time.time() - origin) * self.speed
+
+    def _duration_reached(self, slack: float = 0.0) -> bool:
+        """Whether the plant has been under control for the run's duration: how a run
+        whose controller is not the built-in one (which stops itself) ends."""
+        t0, now = self._control_start(), self._plant_time()
+        return t0 is not None and now is not None and now >= t0 + self.duration - slack
 
     def _prepare_faults(self) -> None:
         own = [f for f in self.opts.faults if f.kind in SUPERVISOR_KINDS]
@@ -272,16 +441,36 @@ class RigRun:
         self._start_telemetry_consumers()
         em, ct = self._daemons()
         self._prepare_faults()
-        # Either order works (the controller waits for the plant's frames), so the two
-        # start together and their start-up costs overlap.
-        self.sup.start_all([em, ct], ready_timeout=READY_TIMEOUT_S)
+        self._start_daemons(em, ct)
+        who = "" if self.kind == "builtin" else f", {self.controller_label.removeprefix('the ')}"
         print(
-            f"rig up: {self.sc.name} at {self.speed:g}x on {self.channel} ({self.mode}); "
+            f"rig up: {self.sc.name} at {self.speed:g}x on {self.channel} ({self.mode}){who}; "
             f"logs in {self.run_dir}",
             file=sys.stderr,
         )
+        if ct is None:
+            print(
+                f"--controller none: the plant holds until a node sends HeatCmd on "
+                f"{self.channel}; the run ends {self.duration:g} s (sim) after it takes "
+                "over, or on Ctrl-C",
+                file=sys.stderr,
+            )
         prog = SimProgress(self.duration, self.speed)
         self._sample_memory(force=True)
+        # Its first seconds on the wire: can this machine keep the speed-up at all?
+        self.pace = start_check(
+            self.rig,
+            self.opts.config,
+            channel=self.channel,
+            interface=self.interface,
+            speed=self.speed,
+            rate_hz=self.sc.design.rate_hz,
+            # A controller under test keeps its own pace (the wire says which): what
+            # this machine must keep is the plant's.
+            frames=("PlantTemps", "HeatCmd") if self.kind == "builtin" else ("PlantTemps",),
+            faults=self.opts.faults,
+        )
+        too_fast = (lambda: False) if self.pace is None else self.pace.failed
 
         def tick() -> None:
             prog()
@@ -289,18 +478,35 @@ class RigRun:
                 inj.tick()
             self._sample_memory()
 
-        dead = self.sup.watch(tick=tick)
+        # The built-in controller stops itself after its duration; any other controller
+        # is stopped here once the plant has been under control that long.
+        ends = (lambda: False) if self.kind == "builtin" else self._duration_reached
+
+        def until() -> bool:
+            return ends() or too_fast()
+
+        dead = self.sup.watch(tick=tick, until=until)
         while dead is not None and self.injectors and self.injectors[0].absorb(dead):
-            dead = self.sup.watch(tick=tick)
+            dead = self.sup.watch(tick=tick, until=until)
         prog.done()
+        if dead is None and self.pace is not None and too_fast():
+            print(f"error: {self.pace.reasons()[0]}; stopping the run", file=sys.stderr)
+            return None  # not a failure of the rig: the run is INVALID (its verdict)
         if dead is None:
-            return "stopped by signal"
-        if not (dead.name == "controller" and dead.returncode == 0):
-            return (
-                f"{dead.name} {describe_exit(dead.returncode or 0)} during the run; "
-                f"its log ({dead.log_file}):\n{dead.tail()}"
-            )
-        return None
+            done = self.kind != "builtin" and self._duration_reached()
+            return None if done else "stopped by signal"
+        ok = self.kind == "builtin" or self._duration_reached(slack=END_SLACK_S)
+        if dead.name == "controller" and dead.returncode == 0 and ok:
+            return None
+        name = (
+            self.controller_label
+            if dead.name == "controller" and self.kind != "builtin"
+            else dead.name
+        )
+        return (
+            f"{name} {describe_exit(dead.returncode or 0)} during the run; "
+            f"its log ({dead.log_file}):\n{dead.tail()}"
+        )
 
     def run(self) -> UpResult:
         failure: str | None = None
@@ -313,26 +519,41 @@ class RigRun:
         finally:
             for inj in self.injectors:
                 inj.close()
+            if self.pace is not None:
+                self.pace.close()
             self._sample_memory(force=True)
             codes = self.sup.stop_all(order=list(STOP_ORDER))
         report = self._report(codes)
+        verdict = judge_run(
+            report,
+            self.run_dir,
+            bounds=self.rig.validity,
+            faults=self.opts.faults,
+            duration=self.duration,
+            early=self.pace.reasons() if self.pace is not None else (),
+        )
+        failure = failure or "; ".join(verdict.get("recorder") or []) or None
         # Written before the review, which can take long (or fail): nothing is lost.
-        write_atomic(self.run_dir / "report.json", json.dumps(report, indent=2, default=str) + "\n")
+        write_report(self.run_dir / "report.json", report)
         if self.opts.recorder_outside:  # the host side reviews and reports
-            return UpResult(self._exit_code(failure), None, failure)
+            return UpResult(self._exit_code(failure, report), None, failure)
         reviewed = self._review(report)
         failure = failure or reviewed
-        return UpResult(self._exit_code(failure), report, failure)
+        return UpResult(self._exit_code(failure, report), report, failure)
 
-    def _exit_code(self, failure: str | None) -> int:
-        """0, or the signal's exit status (130/143), or 5 for a failed run."""
-        return (self.stop.exit_code or EXIT_FAILED) if failure else EXIT_OK
+    def _exit_code(self, failure: str | None, report: dict[str, Any] | None = None) -> int:
+        """0, the signal's exit status (130/143), 5 for a failed run, 6 for an INVALID one."""
+        return exit_status(failure, report, signal_code=self.stop.exit_code)
 
     def _report(self, codes: dict[str, int]) -> dict[str, Any]:
         from hil.runtime.memory import WARM_S
 
         report: dict[str, Any] = {
             "scenario": self.sc.name,
+            "controller_kind": self.kind,
+            "controller_argv": list(self.children["controller"].argv)
+            if "controller" in self.children
+            else None,
             "speed": self.speed,
             "bus": self.mode,
             "channel": self.channel,
@@ -351,6 +572,9 @@ class RigRun:
         self.mem.write_csv(self.run_dir / "memory.csv")
         if self.opts.record is not None:
             report["record_footer"] = record_footer(self.rig, self.opts)
+        tap = report.get("tap")
+        if isinstance(tap, dict) and isinstance(tap.get("wire"), dict):
+            report["wire"] = tap["wire"]  # the controller's timing on the wire (the tap's)
         ctl = report.get("controller")
         if isinstance(ctl, dict) and ctl.get("first_control_wall"):
             report["time_to_first_control_s"] = ctl["first_control_wall"] - self.t_start
@@ -365,7 +589,8 @@ class RigRun:
         if replaced and self.injectors and self.injectors[0].restarts.get("recorder"):
             # kill_recorder: the run is split over the killed recorder's file and its
             # replacement's; no single file has it all, so there is no one review of it.
-            recs = [str(rec), *(str(f) for f in replaced)]
+            killed = rec if rec.exists() else partial_path(rec)  # SIGKILLed: partial
+            recs = [str(killed), *(str(f) for f in replaced)]
             report["recordings"] = recs
             print(
                 f"the recorder was killed and replaced: the run is in {', '.join(recs)}; "
@@ -374,5 +599,5 @@ class RigRun:
             )
             return None
         if rec.exists():
-            return review_into(report, rec, review=not self.opts.no_review)
+            return review_into(report, rec, review=not self.opts.no_review, scenario=self.sc)
         return None

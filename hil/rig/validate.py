@@ -23,15 +23,32 @@ def validate(opts: UpOptions) -> tuple[Rig, Scenario]:
     Sets ``opts.faults`` to the run's faults (the scenario's and ``opts.fault``)."""
     from hil.analysis.feasibility import analyze
     from hil.config.dbc import check_scenario, load_codec
-    from hil.config.schema import load_rig, load_scenario, resolve_scenario, zenoh_config_path
+    from hil.config.schema import (
+        check_setup,
+        load_rig,
+        load_scenario,
+        resolve_scenario,
+        zenoh_config_path,
+    )
     from hil.errors import ConfigError
     from hil.faults.spec import parse_faults
 
     rig = load_rig(opts.config)
     sc = load_scenario(opts.scenario)
     codec = load_codec(rig, opts.config)  # the DBC exists, parses, has every frame/signal used
-    check_scenario(sc, codec, str(resolve_scenario(opts.scenario)))
+    if rig.security.key_file is not None:  # the privileged frames' key: there, owner-only
+        from hil.runtime.secure import read_key
+
+        read_key(rig.security.key_file)
+    sc_where = str(resolve_scenario(opts.scenario))
+    rig_where = str(opts.config or "config/rig.toml")
+    check_setup(rig, sc, rig_where=rig_where, scenario_where=sc_where)
+    check_scenario(sc, codec, sc_where, rig, rig_where)
     cli_faults = parse_faults(opts.fault)
+    if sc.plant.fmu is not None:  # the plant FMU: there, valid, co-simulation, mapped
+        from plant_emulator.fmu.load import check_fmu
+
+        check_fmu(sc.model_copy(update={"faults": [*sc.faults, *cli_faults]}))
     for f in [*sc.faults, *cli_faults]:
         if f.kind == "babble" and isinstance(f.frame, str):
             try:
@@ -48,6 +65,7 @@ def validate(opts: UpOptions) -> tuple[Rig, Scenario]:
             )
         if f.kind == "kill_tap" and not opts.tap:
             raise ConfigError(f"fault {f.label()!r}: there is no tap to kill (add --tap)")
+    check_controller(opts)
     zc = zenoh_config_path(rig)
     if rig.telemetry.enabled and not zc.exists():
         raise ConfigError(
@@ -61,6 +79,37 @@ def validate(opts: UpOptions) -> tuple[Rig, Scenario]:
     if not res.feasible and not opts.force:
         raise res.refusal(detail="no positive gains satisfy eq. 22 (--force runs it anyway)")
     return rig, sc
+
+
+def check_controller(opts: UpOptions) -> None:
+    """``--controller`` / ``--controller-cmd``: one of them, a program that exists, a
+    kill fault only of a controller that is there; a controller that is not the
+    built-in one is judged on the wire, so the tap runs (``opts.tap`` set)."""
+    from hil.errors import ConfigError
+    from hil.rig.commands import controller_cmd_argv
+    from hil.rig.options import CONTROLLER_KINDS
+
+    if opts.controller not in CONTROLLER_KINDS:
+        raise ConfigError(
+            f"--controller {opts.controller!r}: one of {', '.join(CONTROLLER_KINDS)} "
+            "(or --controller-cmd CMD)"
+        )
+    if opts.controller_cmd is not None:
+        if opts.controller != "builtin":
+            raise ConfigError(
+                f"--controller-cmd {opts.controller_cmd!r} with --controller "
+                f"{opts.controller}: give one of them"
+            )
+        controller_cmd_argv(opts.controller_cmd)
+    kind = opts.controller_kind
+    for f in opts.faults:
+        if f.kind == "kill_controller" and kind == "none":
+            raise ConfigError(
+                f"fault {f.label()!r}: --controller none: hil up starts no controller to kill"
+            )
+    if kind != "builtin" and not opts.tap:
+        log.info("--controller %s: the tap runs too (the controller is judged on the wire)", kind)
+        opts.tap = True
 
 
 @dataclass(frozen=True)

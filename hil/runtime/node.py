@@ -1,7 +1,9 @@
 """What both daemons do on the bus and beside it, written once.
 
 A :class:`Node` is one daemon's end of the rig: it drains the bus into a listener
-that E2E-checks every frame (no receive thread), encodes frames with their E2E CRC
+that E2E-checks every frame (no receive thread; its peer's cyclic frames through the
+full receive side of :mod:`hil.protocol.e2e_sm`: Profile 1 check, arrival time, E2E
+state machine), encodes frames with their E2E CRC
 and counter and sends them through the fault injector when the daemon has bus
 faults (on the bus itself otherwise), tells which cycles a cyclic frame is due on
 (its DBC cycle time unless the daemon's configuration says otherwise), clips
@@ -21,15 +23,25 @@ from typing import Any, Protocol
 
 import can
 
+from hil.config.schema import E2ESection
 from hil.faults.schedule import FaultSchedule
 from hil.faults.transforms import BusFaults
-from hil.protocol.codec import Codec, SignalValue
+from hil.protocol.codec import Codec, FrameDecoder, SignalValue
+from hil.protocol.e2e_sm import E2EReceiver
 from hil.runtime.bus import LatestFrames, Received, drain
 from hil.runtime.events import EventLog
 from hil.runtime.inject import FaultEvents, FaultyBus
 from hil.runtime.process import write_atomic
 
 log = logging.getLogger(__name__)
+
+
+def sender_period(codec: Codec, frame: str, step_s: float) -> float:
+    """How often a daemon whose cycle is ``step_s`` sends cyclic ``frame`` (simulated s):
+    its DBC cycle time rounded to whole cycles, as :attr:`Node.every` does it."""
+    cycle = codec.frame(frame).cycle_time_s or step_s
+    return max(1, round(cycle / step_s)) * step_s
+
 
 #: PlantSession.SessionFlags bit 0 (the DBC's comment): the plant has been under control
 #: and ControlStart is valid.
@@ -88,6 +100,9 @@ class Node:
         events: EventLog | None = None,
         clock: Clock | None = None,
         periods: Mapping[str, float] | None = None,
+        checked: Mapping[str, float] | None = None,
+        e2e: E2ESection | None = None,
+        speed: float = 1.0,
     ) -> None:
         self.name = name
         self.bus = bus
@@ -95,7 +110,9 @@ class Node:
         self.tel = telemetry
         self.events = events
         self.clock = clock or Clock()
-        self.listener = LatestFrames(codec.decoder(tuple(receives)), clock=self.clock.monotonic)
+        decoder = codec.decoder(tuple(receives))
+        self.e2e = self._receivers(decoder, checked or {}, e2e or E2ESection(), speed)
+        self.listener = LatestFrames(decoder, clock=self.clock.monotonic)
         self.enc = {n: codec.encoder(n) for n in sends}
         periods = dict(periods or {})
         self.every = {
@@ -119,9 +136,42 @@ class Node:
         self.fault_events: FaultEvents | None = None
 
     # ------------------------------------------------------------------ receive
+    def _receivers(
+        self, decoder: FrameDecoder, checked: Mapping[str, float], e2e: E2ESection, speed: float
+    ) -> dict[str, E2EReceiver]:
+        """The full E2E receive side (:mod:`hil.protocol.e2e_sm`) on each frame of
+        ``checked`` (name -> its sender's period, simulated s); the other frames keep the
+        plain counter check."""
+        out = {}
+        sm = e2e.sm()
+        for frame, period_s in checked.items():
+            rx = E2EReceiver(
+                e2e.p01(self.codec.e2e(frame).max_delta_counter_init),
+                sm,
+                min_gap_s=e2e.min_gap_cycles * period_s / speed,
+            )
+            decoder.use_checker(self.codec.frame_id(frame), rx)
+            out[frame] = rx
+        return out
+
+    def e2e_summary(self) -> dict[str, dict[str, object]]:
+        """Per checked frame: its E2E state, invalid episodes and status counts."""
+        return {name: rx.summary() for name, rx in self.e2e.items()}
+
     def drain(self) -> int:
         """Feed every frame waiting on the bus to the listener (never blocks)."""
         return drain(self.bus, self.listener)
+
+    def discard_pending(self, limit: int = 100_000) -> int:
+        """Drop the frames the bus queued before the loop starts, unread (never blocks).
+
+        A node that opens its bus, then waits (for a recorder, a standby hand-over),
+        finds its socket full of frames seconds old; fed to the listener they would start
+        its first cycle on stale data (a SAFE episode before control ever began)."""
+        n = 0
+        while n < limit and self.bus.recv(timeout=0) is not None:
+            n += 1
+        return n
 
     def get(self, frame: str) -> Received | None:
         """The newest valid frame of that name (None if none yet)."""

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 from hil.errors import ConfigError, FrameError
 from hil.protocol.codec import Codec, FrameInfo, SignalInfo, counter_name, crc_name
+from hil.protocol.secoc import read_secoc
 
 #: The DBC node whose messages ``hil send`` sends without ``--force``.
 OPERATOR = "OPERATOR"
@@ -93,8 +94,21 @@ def parse_assignments(message: str, items: Iterable[str]) -> dict[str, str]:
 
 
 def operator_messages(codec: Codec) -> list[FrameInfo]:
-    """The DBC's messages the OPERATOR node sends."""
-    return [f for f in codec.frames if OPERATOR in f.senders]
+    """The DBC's messages the OPERATOR node sends (not the authenticator frames, which
+    ``hil send --key`` fills in)."""
+    auth = authenticators(codec)
+    return [f for f in codec.frames if OPERATOR in f.senders and f.name not in auth]
+
+
+def authenticators(codec: Codec) -> dict[str, str]:
+    """Authenticator frame -> the privileged frame it authenticates (the DBC's SecOC)."""
+    pdus = read_secoc(codec.database, str(codec.dbc_path))
+    return {p.auth: p.payload for p in pdus.values()}
+
+
+def privileged(codec: Codec) -> frozenset[str]:
+    """The frames that carry an authenticator frame (SetPoints, PlantCommand)."""
+    return frozenset(authenticators(codec).values())
 
 
 def build(
@@ -110,6 +124,12 @@ def build(
     if frame is None:
         ops = ", ".join([f.name for f in operator_messages(codec)] + list(SHORTCUTS))
         raise ConfigError(f"no message {message!r} in {codec.dbc_path}; the operator's: {ops}")
+    auth = authenticators(codec)
+    if message in auth and not force:
+        raise ConfigError(
+            f"{message} is the authenticator of {auth[message]}: hil send fills it in "
+            f"(--key FILE); --force to send one by hand"
+        )
     if OPERATOR not in frame.senders and not force:
         raise ConfigError(
             f"{message} is sent by {', '.join(frame.senders) or 'no node'}, not by "

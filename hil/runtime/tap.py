@@ -22,15 +22,20 @@ import logging
 import pathlib
 import threading
 import time
+from array import array
 from collections import Counter
+from collections.abc import Mapping
 from typing import Protocol
 
 import can
+import numpy as np
 
 from hil.errors import ConfigError, FrameError
 from hil.protocol.codec import Codec
 
 log = logging.getLogger("hil.runtime.tap")
+#: sim s between the tap's ``wire`` samples (on-wire controller timing so far)
+WIRE_EVERY_S = 5.0
 
 
 class Publisher(Protocol):
@@ -43,7 +48,13 @@ class Tap(can.Listener):
     """A listener for a :class:`can.Notifier`: decode, check, count, publish."""
 
     def __init__(
-        self, codec: Codec, telemetry: Publisher | None, *, speed: float, every: int = 1
+        self,
+        codec: Codec,
+        telemetry: Publisher | None,
+        *,
+        speed: float,
+        every: int = 1,
+        cmd_period_s: float | None = None,
     ) -> None:
         self.codec = codec
         self.tel = telemetry
@@ -56,6 +67,13 @@ class Tap(can.Listener):
         self._clock: tuple[float, float] | None = None  # (SimTime, rx timestamp)
         self._lock = threading.Lock()
         self._last_stats = -1.0
+        # On-wire timing (hil.analysis.wire): HeatCmd and PlantTemps kernel timestamps,
+        # the commands from the first RUNNING one on; the nominal period in sim s.
+        self.cmd_period_s = cmd_period_s or codec.frame("HeatCmd").cycle_time_s or 0.01
+        self._cmd_ts: array[float] = array("d")
+        self._temps_ts: array[float] = array("d")
+        self._last_running = -1
+        self._last_wire = -1.0
 
     def sim_time(self, ts: float) -> float:
         if self._clock is None:
@@ -90,6 +108,8 @@ class Tap(can.Listener):
                 return
             if dec.name == "PlantClock" and verdict == "ok":
                 self._clock = (float(dec.signals["SimTime"]), ts)
+            if dec.crc_ok:
+                self._wire_frame(dec.name, dec.signals, ts)
             self._per_id[dec.frame_id] += 1
             n = self._per_id[dec.frame_id]
         t = self.sim_time(ts)
@@ -105,10 +125,44 @@ class Tap(can.Listener):
             if t - self._last_stats >= 1.0:
                 self._last_stats = t
                 self.tel.publish("stats", t, frames=self.frames, **dict(self.counts))
+            if t - self._last_wire >= WIRE_EVERY_S:
+                self.publish_wire(t)
+
+    def _wire_frame(self, name: str, signals: Mapping[str, object], ts: float) -> None:
+        if name == "PlantTemps":
+            self._temps_ts.append(ts)
+        elif name == "HeatCmd":
+            running = signals.get("CtrlState") == 1  # CtrlState.RUNNING
+            if running or self._last_running >= 0:
+                self._cmd_ts.append(ts)
+            if running:
+                self._last_running = len(self._cmd_ts)
+
+    def wire(self) -> dict[str, float | int | None]:
+        """On-wire controller timing so far (:func:`hil.analysis.wire.wire_timing`, wall
+        s), over the commands from the first to the last with CtrlState RUNNING."""
+        from hil.analysis.wire import wire_timing
+
+        with self._lock:
+            cmd = np.frombuffer(self._cmd_ts, dtype=np.float64)[: max(self._last_running, 0)]
+            temps = np.frombuffer(self._temps_ts, dtype=np.float64).copy()
+            cmd = cmd.copy()
+        return wire_timing(cmd, temps, period_s=self.cmd_period_s / self.speed).as_dict()
+
+    def publish_wire(self, t: float | None = None) -> None:
+        """Publish :meth:`wire` on ``…/bus/wire`` (at ``t``, default the newest frame's)."""
+        if self.tel is None or self._last_running < 0:
+            return
+        t = self.sim_time(time.time()) if t is None else t
+        if t != t:
+            return
+        self._last_wire = t
+        self.tel.publish("wire", t, **{k: v for k, v in self.wire().items() if v is not None})
 
     def summary(self) -> dict[str, object]:
+        wire = self.wire() if self._last_running >= 0 else None
         with self._lock:
-            return {"frames": self.frames, "verdicts": dict(self.counts)}
+            return {"frames": self.frames, "verdicts": dict(self.counts), "wire": wire}
 
 
 #: python-can's binary writers cannot be gzip-compressed (.blf and .db refuse, .mf4

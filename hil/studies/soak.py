@@ -27,8 +27,8 @@ import numpy as np
 from hil.faults.spec import parse_fault
 from hil.protocol.enums import CtrlState, PlantMode
 from hil.runtime.memory import WARM_S, MemoryLog
-from hil.studies.campaign.judge import analyze_run
-from hil.studies.rundir import controller_transitions, load_trace, telemetry_published
+from hil.studies.campaign.judge import analyze_run, controller_changes
+from hil.studies.rundir import load_trace, telemetry_published
 from hil.studies.soak_report import markdown
 from hil.studies.up_run import run_up
 
@@ -175,6 +175,8 @@ def analyze(
             k: ctl.get(k)
             for k in ("state", "cycles", "overruns", "latency_p99", "lateness_p99", "rx_rejected")
         },
+        "controller_kind": base.get("controller_kind"),
+        "wire": base.get("wire"),
         "recording": base.get("recording"),
         "recording_complete": base.get("recording_complete"),
         "published": telemetry_published(run_dir),
@@ -183,7 +185,7 @@ def analyze(
     # The controller leaving RUNNING: expected inside a fault's window, a finding outside.
     off = [
         (t, state, code)
-        for t, state, code in controller_transitions(run_dir)
+        for t, state, code in controller_changes(report, run_dir, codec)
         if state != CtrlState.RUNNING.name
     ]
     outside = [

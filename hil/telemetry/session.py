@@ -142,6 +142,13 @@ def open_session(config_path: Path | None, *, role: str) -> zenoh.Session:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
         where = config_path or default_config_path()
+        from hil.runtime.ports import explain_in_use
+
+        held = explain_in_use(str(exc))
+        if held is not None:
+            raise HilError(
+                f"cannot open Zenoh session (role {role}, config {where}): {held}"
+            ) from exc
         raise HilError(
             f"cannot open Zenoh session (role {role}, config {where}): {exc}; "
             "is another process of this role running, or the router down?"

@@ -1,8 +1,8 @@
 """N kiln plants at once: a numpy twin of :meth:`plant_emulator.model.kiln.Plant.step`.
 
-Every element has its own Table-1 parameters, true c and actuator lags; the
-saturation limits and the transport delay are shared.  The RK4 stages, the
-actuator lags, the clipping and the FIFO of delayed commands follow
+Every element has its own Table-1 parameters, true c and actuator lags, and may have
+its own upper heat limits and transport delay (else the shared ones of ``act``).  The
+RK4 stages, the actuator lags, the clipping and the FIFO of delayed commands follow
 :class:`~plant_emulator.model.kiln.Plant` operation for operation, so element i
 reproduces a scalar ``Plant`` with the same parameters to rounding.  Pure.
 """
@@ -21,7 +21,7 @@ from plant_emulator.model.kiln import ActuatorParams, Coeffs, KilnParams, steady
 Arr = NDArray[np.float64]
 
 
-def _col(values: Sequence[float]) -> Arr:
+def _col(values: Sequence[float] | Arr) -> Arr:
     return np.asarray(values, dtype=float)
 
 
@@ -29,7 +29,9 @@ class BatchPlant:
     """Kilns plus actuators for N parameter sets, zero-order-hold inputs, fixed-step RK4.
 
     ``kilns``, ``c`` and ``tau`` (pairs) have one entry per element; ``act``
-    supplies p_min, p_max and the transport delay (its ``tau`` is ignored).
+    supplies p_min, p_max and the transport delay (its ``tau`` is ignored);
+    ``p_max`` (two arrays, inf: unlimited) and ``delay`` (an array, s) give each
+    element its own instead.
     """
 
     def __init__(
@@ -42,6 +44,8 @@ class BatchPlant:
         x2: float,
         *,
         max_step: float = 0.01,
+        p_max: tuple[Arr, Arr] | None = None,
+        delay: Arr | None = None,
     ) -> None:
         n = len(kilns)
         if not n == len(c) == len(tau):
@@ -67,6 +71,11 @@ class BatchPlant:
         self.W = np.stack([_col([s[0] for s in ss]), _col([s[1] for s in ss])])
         self._queue: deque[tuple[float, Arr, Arr]] = deque()
         self._current: tuple[Arr, Arr] | None = None
+        self.p_max: tuple[Arr | float | None, Arr | float | None] = (
+            act.p_max if p_max is None else (_col(p_max[0]), _col(p_max[1]))
+        )
+        self.delay = None if delay is None else _col(delay)
+        self._ring: _Ring | None = None
 
     @property
     def x1(self) -> Arr:
@@ -105,18 +114,28 @@ class BatchPlant:
             self._current = (c1, c2)
         return self._current
 
+    def _delayed_each(self, dt: float, t: float, u1: Arr, u2: Arr) -> tuple[Arr, Arr]:
+        """:meth:`_delayed` with a delay per element: each element's own FIFO."""
+        assert self.delay is not None
+        if self._ring is None:
+            self._ring = _Ring(self.delay, dt, self.w1, self.w2)
+        return self._ring.push(t, u1, u2)
+
     def step(self, dt: float, u1: Arr, u2: Arr, *, t: float = 0.0) -> None:
         """Advance every element by dt (s) with its commands held constant."""
-        v1, v2 = self._delayed(t, u1, u2)
+        if self.delay is None:
+            v1, v2 = self._delayed(t, u1, u2)
+        else:
+            v1, v2 = self._delayed_each(dt, t, u1, u2)
         a = self.act
         if a.p_min[0] is not None:
             v1 = np.maximum(v1, a.p_min[0])
-        if a.p_max[0] is not None:
-            v1 = np.minimum(v1, a.p_max[0])
+        if self.p_max[0] is not None:
+            v1 = np.minimum(v1, self.p_max[0])
         if a.p_min[1] is not None:
             v2 = np.maximum(v2, a.p_min[1])
-        if a.p_max[1] is not None:
-            v2 = np.minimum(v2, a.p_max[1])
+        if self.p_max[1] is not None:
+            v2 = np.minimum(v2, self.p_max[1])
         V = np.stack([np.broadcast_to(v1, (self.n,)), np.broadcast_to(v2, (self.n,))])
         n = max(1, math.ceil(dt / self.max_step - 1e-9))
         h = dt / n
@@ -138,3 +157,41 @@ class BatchPlant:
             X = X + h6 * (D1 + 2.0 * D2 + 2.0 * D3 + D4)
             W = W + h6 * (E1 + 2.0 * E2 + 2.0 * E3 + E4)
         self.X, self.W = X, W
+
+
+class _Ring:
+    """Per-element FIFOs of delayed commands, as :meth:`Plant._delayed` keeps one.
+
+    Slot k holds the command pushed at the k-th step with its due time (t + delay); an
+    element's head advances over every due command, the last one is delivered.  A
+    delay of 0 delivers the command at once, as the scalar plant does.
+    """
+
+    def __init__(self, delay: Arr, dt: float, w1: Arr, w2: Arr) -> None:
+        n = delay.shape[0]
+        self.delay = delay
+        self.size = math.ceil(float(np.max(delay, initial=0.0)) / dt) + 3
+        self.due = np.zeros((self.size, n))
+        self.u = np.zeros((2, self.size, n))
+        self.head = np.zeros(n, np.int64)
+        self.count = 0
+        self.cur = np.stack([np.array(w1, dtype=float), np.array(w2, dtype=float)])
+        self.cols = np.arange(n)
+
+    def push(self, t: float, u1: Arr, u2: Arr) -> tuple[Arr, Arr]:
+        slot = self.count % self.size
+        self.due[slot] = t + self.delay
+        self.u[0, slot] = u1
+        self.u[1, slot] = u2
+        self.count += 1
+        cur = self.cur.copy()
+        while True:
+            idx = self.head % self.size
+            ok = (self.head < self.count) & (self.due[idx, self.cols] <= t + 1e-9)
+            if not ok.any():
+                break
+            cols = self.cols[ok]
+            cur[:, cols] = self.u[:, idx[ok], cols]
+            self.head[ok] += 1
+        self.cur = cur
+        return cur[0], cur[1]

@@ -9,7 +9,6 @@ daemon's listener drained it, on the fake clock.
 from __future__ import annotations
 
 import itertools
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,9 +23,9 @@ from hil.protocol.codec import Codec
 from hil.protocol.enums import CtrlState, FaultCode, PlantCommandCode, PlantMode, SensorStatus
 from hil.runtime.events import EventLog, read_events
 from hil.runtime.loop import Tick
-from hil.runtime.node import Clock
 from plant_emulator.daemon import Emulator
 from plant_emulator.model.kiln import steady_state_input
+from tests.support.stepping import FakeClock, virtual_pair
 
 CODEC = Codec()
 RIG = load_rig()
@@ -39,32 +38,10 @@ CTL_FRAMES = ("HeatCmd", "CtrlStatus", "CtrlGains", "CtrlSliding")
 PLANT_FRAMES = ("PlantTemps", "PlantStatus", "PlantClock", "PlantSession")
 
 
-class FakeClock:
-    def __init__(self, now: float = 50.0) -> None:
-        self.now = now
-
-    def monotonic(self) -> float:
-        return self.now
-
-    def wall(self) -> float:
-        return 1.7e9 + self.now
-
-    def sleep(self, dt: float) -> None:
-        self.now += dt
-
-    def clock(self) -> Clock:
-        return Clock(self.monotonic, self.wall, self.sleep)
-
-
 @pytest.fixture
 def buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
-    channel = f"step-{uuid.uuid4().hex[:8]}"
-    pair = tuple(
-        can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(2)
-    )
-    yield pair  # type: ignore[misc]
-    for b in pair:
-        b.shutdown()
+    with virtual_pair("step") as pair:
+        yield pair
 
 
 class Reader:
@@ -152,10 +129,14 @@ def test_controller_step_by_step(tmp_path: Path, buses: tuple[can.BusABC, can.Bu
     # Temperatures but not the plant's clock: still WAITING.
     for _ in range(9):
         assert cycle(clock=False)["CtrlState"] == CtrlState.WAITING
-    # The clock and session arrive (cycle 10): RUNNING, starting from the delivered heat.
+    # The clock and session arrive from cycle 10 on, every 10th cycle; the E2E state
+    # machine uses a frame once two more in sequence confirm the first (cycle 30): RUNNING
+    # from then, starting from the delivered heat.
+    for _ in range(20):
+        assert cycle()["CtrlState"] == CtrlState.WAITING
     cmds = [cycle() for _ in range(40)]
     assert all(c["CtrlState"] == CtrlState.RUNNING for c in cmds)
-    assert ctl.t0 == pytest.approx(100.0 + 10 * T)
+    assert ctl.t0 == pytest.approx(100.0 + 30 * T)
     first = (cmds[0]["Tf1_cmd"], cmds[0]["Tf2_cmd"])
     assert all(abs(a - b) <= SLEW_STEP + Q_W for a, b in zip(first, hold, strict=True))
     for a, b in itertools.pairwise(cmds):
@@ -163,7 +144,7 @@ def test_controller_step_by_step(tmp_path: Path, buses: tuple[can.BusABC, can.Bu
         assert abs(b["Tf2_cmd"] - a["Tf2_cmd"]) <= SLEW_STEP + Q_W
     # Status frames every status_period_s (10 cycles), from the modes' state.
     status = [(i, s) for i, n, s in seen if n == "CtrlStatus"]
-    assert [i for i, _ in status] == list(range(0, 50, 10))
+    assert [i for i, _ in status] == list(range(0, 70, 10))
     assert status[0][1]["State"] == CtrlState.WAITING
     assert status[-1][1]["State"] == CtrlState.RUNNING
     assert status[-1][1]["Flags"] & 1  # FEASIBLE
@@ -203,11 +184,16 @@ def test_controller_step_by_step(tmp_path: Path, buses: tuple[can.BusABC, can.Bu
     ov = read_events(tmp_path / "controller.events.jsonl", event="override")
     assert (ov[0]["on"], ov[0]["dT1_ref"], ov[0]["dT2_ref"]) == (True, 612.5, 701.25)
     assert [e["on"] for e in ov] == [True, False]
-    assert evs[0]["t"] == pytest.approx(100.0 + 10 * T)  # on the plant's clock
+    assert evs[0]["t"] == pytest.approx(100.0 + 30 * T)  # on the plant's clock
     s = ctl.summary()
     # One takeover: the stale episode was shorter than the plant's watchdog.
     assert s["state"] == "SAFE" and s["takeovers"] == 1 and s["t0"] == ctl.t0
-    assert s["rx_ok"] == plant.sent + 2 and s["rx_rejected"] == 0  # + the two SetPoints
+    # + the two SetPoints; the first two frames of each plant frame are not used (the E2E
+    # state machine's start-up), and not rejects either
+    assert s["rx_ok"] == plant.sent - 8 + 2 and s["rx_rejected"] == 0
+    assert {n: e["state"] for n, e in s["e2e"].items()} == dict.fromkeys(
+        ("PlantTemps", "PlantStatus", "PlantClock", "PlantSession"), "VALID"
+    )
     # HeatCmd every cycle, the three status frames every 10th, four at the stop.
     assert s["tx_frames"] == k + 3 * len(range(0, k, 10)) + 4 and s["tx_errors"] == 0
 
@@ -296,12 +282,14 @@ def test_emulator_step_by_step(tmp_path: Path, buses: tuple[can.BusABC, can.BusA
     assert float((tmp_path / "ready").read_text()) == pytest.approx(1.7e9 + start)
     tr = {k: list(v) for k, v in emu.trace.items()}  # type: ignore[union-attr]
     mode = tr["mode"]
-    assert set(mode[:10]) == {PlantMode.HOLDING}
-    assert emu.control_start == pytest.approx(10 * STEP)
-    assert (tr["u1"][10], tr["u2"][10]) == u
+    # The first two commands (ticks 10, 11) confirm the sequence (the E2E state machine's
+    # start-up); the third is the first applied.
+    assert set(mode[:12]) == {PlantMode.HOLDING}
+    assert emu.control_start == pytest.approx(12 * STEP)
+    assert (tr["u1"][12], tr["u2"][12]) == u
     # Last command at t = 0.5 s: the watchdog trips at the first tick more than 1 s later.
     trip = mode.index(PlantMode.WATCHDOG_TRIPPED)
-    assert trip == 151 and set(mode[10:trip]) == {PlantMode.RUNNING}
+    assert trip == 151 and set(mode[12:trip]) == {PlantMode.RUNNING}
     assert tr["u1"][trip:] == [0.0] * (170 - trip)
     # Frames at their DBC cycle times: temperatures every tick, the rest every 10th.
     by_name: dict[str, list[int]] = {}
@@ -312,7 +300,7 @@ def test_emulator_step_by_step(tmp_path: Path, buses: tuple[can.BusABC, can.BusA
         assert by_name[n] == list(range(0, 170, 10)), n
     sess = [s for _, n, s in frames if n == "PlantSession"]
     assert sess[0]["SessionFlags"] == 0 and sess[-1]["SessionFlags"] == 1
-    assert sess[-1]["ControlStart"] == pytest.approx(0.1)
+    assert sess[-1]["ControlStart"] == pytest.approx(0.12)
     status = [(k, s) for k, n, s in frames if n == "PlantStatus"]
     assert status[-1][1]["PlantMode"] == PlantMode.WATCHDOG_TRIPPED
     temps = [s for _, n, s in frames if n == "PlantTemps"]
@@ -331,7 +319,7 @@ def test_emulator_step_by_step(tmp_path: Path, buses: tuple[can.BusABC, can.BusA
     assert watchdog_trips(tmp_path) == [(pytest.approx(1.51), pytest.approx(1.01))]
     s = emu.summary()
     assert s["watchdog_trips"] == 1 and s["mode"] == "WATCHDOG_TRIPPED"
-    assert s["rx_ok"] == 41 and s["tx_frames"] == len(frames)
+    assert s["rx_ok"] == 41 - 2 and s["rx_ignored"] == 2 and s["tx_frames"] == len(frames)
 
 
 def test_emulator_interlock_and_its_reset_over_the_bus(
@@ -346,17 +334,18 @@ def test_emulator_interlock_and_its_reset_over_the_bus(
     cmd = Commander(bus)
     for k in range(5):
         if k == 3:
-            cmd.command(PlantCommandCode.RESET_INTERLOCK)  # still too hot: latched again
+            cmd.command(PlantCommandCode.RESET_INTERLOCK)  # still too hot: refused
         fc.now = emu.sim_clock.start + k * STEP
         emu.step(Tick(index=k, deadline=fc.now, wake=fc.now))
-    assert emu.safety.mode is PlantMode.INTERLOCK and emu.safety.interlocks == 2
-    assert emu.summary()["applied"] == [0.0, 0.0]
+    assert emu.safety.mode is PlantMode.INTERLOCK and emu.safety.interlocks == 1
+    s = emu.summary()
+    assert s["applied"] == [0.0, 0.0] and s["interlock_resets_refused"] == 1
     emu.node.events.close()  # type: ignore[union-attr]
     f = tmp_path / "emulator.events.jsonl"
     assert [(e["t"], e["from"], e["to"], e["reason"]) for e in read_events(f, event="mode")] == [
         (0.0, "HOLDING", "INTERLOCK", "over-temperature"),
-        (pytest.approx(0.03), "INTERLOCK", "HOLDING", "interlock reset"),
-        (pytest.approx(0.03), "HOLDING", "INTERLOCK", "over-temperature"),
     ]
+    (refused,) = read_events(f, event="interlock_reset_refused")
+    assert refused["t"] == pytest.approx(0.03) and "not below 550 K" in refused["reason"]
     ev = read_events(f, event="interlock")
-    assert len(ev) == 2 and ev[0]["dT2"] == pytest.approx(SC.initial.dT2)
+    assert len(ev) == 1 and ev[0]["dT2"] == pytest.approx(SC.initial.dT2)

@@ -25,6 +25,8 @@ import pytest
 from hil.analysis import build
 from hil.config.schema import load_rig, load_scenario
 from hil.protocol.codec import Codec
+from hil.protocol.e2e import Verdict
+from hil.protocol.e2e_sm import E2EReceiver
 from hil.protocol.enums import CtrlState, PlantMode
 from hil.runtime.process import StopFlag
 from plant_emulator.daemon import Emulator
@@ -80,7 +82,12 @@ def emulator(tmp_path: Path, duration: float) -> Iterator[Run]:
     """
     channel = f"kiln-{uuid.uuid4().hex[:8]}"
     emu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    test_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    # The test sends frames without a timestamp (0): the E2E arrival-time check does not
+    # apply (hil.protocol.e2e_sm), as for a bus without receive timestamps; its bursts of
+    # bad frames would be EARLY otherwise.
+    test_bus = can.Bus(
+        interface="virtual", channel=channel, receive_own_messages=False, preserve_timestamps=True
+    )
     ready = tmp_path / "ready"
     stop = StopFlag()
     emu = Emulator(
@@ -217,7 +224,7 @@ def test_emulator_follows_the_model_and_its_watchdog_cuts_the_heat(tmp_path: Pat
     w1 = tr["w1"][after]
     assert w1[-1] < w1[0] and np.all(np.diff(w1) <= 0), "delivered heat decays toward 0"
     assert s["watchdog_trips"] == 1 and s["mode"] == "WATCHDOG_TRIPPED"
-    assert s["rx_ok"] == cmd.sent
+    assert s["rx_ok"] == cmd.sent - 2  # the first two confirm the sequence (E2E start-up)
 
 
 # ----------------------------------------------------------------------------- bad frames
@@ -260,6 +267,11 @@ def test_invalid_frames_are_counted_by_kind_and_never_applied(tmp_path: Path) ->
         0,
     )
     counter = 0
+    # What the emulator's E2E receive side makes of each HeatCmd that reaches its counter
+    # check (hil.protocol.e2e_sm): a repeat makes the next frames SYNC, a window with
+    # too few good frames makes the state machine INVALID for a while, the first two
+    # frames only confirm the sequence; the same specification, run beside the emulator.
+    shadow = E2EReceiver(RIG.e2e.p01(CODEC.e2e("HeatCmd").max_delta_counter_init), RIG.e2e.sm())
 
     def payload(u: tuple[float, float], state: int = RUNNING) -> bytes:
         return enc.pack({"CtrlState": state, "Tf1_cmd": u[0], "Tf2_cmd": u[1]}, counter=counter)
@@ -267,11 +279,20 @@ def test_invalid_frames_are_counted_by_kind_and_never_applied(tmp_path: Path) ->
     def send(
         bus: can.BusABC, data: bytes, kind: str, *, dlc: int = 8, arb: int = fid, **kw: Any
     ) -> None:
+        plain = not kw  # a standard data frame (not extended, not remote)
         bus.send(
             can.Message(
                 arbitration_id=arb, is_extended_id=kw.pop("ext", False), dlc=dlc, data=data, **kw
             )
         )
+        if arb == fid and dlc == 8 and plain:
+            if kind == "rx_bad_crc":
+                shadow.crc_error()
+            elif kind in ("rx_ok", "rx_out_of_range", "rx_bad_counter"):
+                check = shadow.check(data[1] & 0x0F)
+                if not check.accepted:
+                    start_up = check.verdict in (Verdict.INITIAL, Verdict.UNCONFIRMED)
+                    kind = "rx_ignored" if start_up else "rx_bad_counter"
         expected[kind] += 1
 
     with emulator(tmp_path, duration=6.0) as run:
@@ -351,7 +372,8 @@ def test_a_valid_command_from_a_controller_not_running_does_not_release_the_hold
             cmd.send(50000.0, 50000.0, state=state)
             time.sleep(0.01)
     tr = run.trace()
-    assert run.summary["rx_ok"] == 10 and run.summary["control_start"] is None
+    s = run.summary  # the first two confirm the sequence (E2E start-up), not used
+    assert (s["rx_ok"], s["rx_ignored"], s["control_start"]) == (8, 2, None)
     assert np.all(tr["mode"] == PlantMode.HOLDING)
     assert np.all(tr["u1"] == hold()[0]) and np.all(tr["u2"] == hold()[1])
 

@@ -631,9 +631,9 @@ def test_interlock_trips_on_a_hot_kiln_latches_and_is_reset_over_the_bus() -> No
     """A sensor reading 40 K low on kiln 2 makes the controller heat it past a test rig's
     720 K interlock: heat off, latched after the fault is over, until a PlantCommand
     reset_interlock frame; then the plant runs the controller's commands again."""
-    rig = RIG.model_copy(
-        update={"emulator": RIG.emulator.model_copy(update={"interlock_dT_K": 720.0})}
-    )
+    # A reset is taken 10 K below the threshold (the kiln cools while latched).
+    em = RIG.emulator.model_copy(update={"interlock_dT_K": 720.0, "interlock_reset_margin_K": 10.0})
+    rig = RIG.model_copy(update={"emulator": em})
     reset_at: list[float] = []
 
     def operator(bus: can.BusABC, emu: Emulator) -> None:
@@ -714,13 +714,15 @@ def test_campaign_frame_fuzz_accounts_for_every_frame_and_applies_none() -> None
 
     r = fuzz_frames(3000, seed=1)
     assert r["violations"] == [] and r["counted"] == 3000 and r["none_applied"]
+    # Out-of-range frames are not in the list: in a random stream the E2E state machine
+    # (hil.protocol.e2e_sm) rejects nearly every frame before its range check (their
+    # exact counts: tests/host/test_emulator_virtual.py).
     assert all(
         r["by_kind"][k] > 0
         for k in (
             "rx_bad_crc",
             "rx_bad_counter",
             "rx_bad_length",
-            "rx_out_of_range",
             "rx_unknown",
             "rx_ignored",
         )

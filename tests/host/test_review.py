@@ -137,7 +137,8 @@ def test_cli_json_and_plot(
     png = tmp_path / "review.png"
     assert run_cli([str(path), "--json", "--plot", str(png)]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {*METRIC_KEYS, "samples", "duration_s"}
+    assert set(out) == {*METRIC_KEYS, "samples", "duration_s", "validity"}
+    assert out["validity"]["verdict"] == "VALID", out["validity"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert run_cli([str(path)]) == 0
     assert "dT1_rise_time_s" in capsys.readouterr().out

@@ -124,6 +124,22 @@ def test_varied_plants_equal_the_scalar_loop_with_that_plant():
         same_metrics(sw.run.metrics_of(i), ref.metrics)
 
 
+def test_per_variant_heat_limits_and_delays_equal_the_scalar_loop():
+    sc = scenario("rig-saturation")
+    vary = variants.parse_vary(
+        "c=772:1127,p_max1=90000:140000,p_max2=60000:90000,delay=0:0.35", variants.nominal(sc)
+    )
+    p = variants.draw_variants(sc, vary, 3, seed=2)
+    p["delay"][0] = 0.0  # one without a delay among delayed ones
+    sw = sweep.run_sweep(sc, p)
+    for i in range(3):
+        ref = simulate(sc, true_plant=variants.variant_plant(sc, p, i))
+        same_metrics(sw.run.metrics_of(i), ref.metrics)
+    # the limits bite: the variant with the lowest Tf1 limit peaks just under it (lag)
+    lo = int(np.argmin(p["p_max1"]))
+    assert 0.98 * p["p_max1"][lo] < sw.run.metrics["Tf1_peak_W"][lo] <= p["p_max1"][lo]
+
+
 @pytest.mark.parametrize("ramp_s", [0.0, 40.0])
 def test_stopped_variants_equal_the_scalar_loop(ramp_s):
     """Infeasible design, no command limit: temperatures leave ±5000 K at different times

@@ -29,6 +29,8 @@ CYCLES_MS = {
     "CtrlSliding": 100,
     "SetPoints": 100,
     "PlantCommand": None,
+    "SetPointsAuth": None,
+    "PlantCommandAuth": None,
 }
 IDS = {
     "PlantTemps": 0x100,
@@ -41,6 +43,8 @@ IDS = {
     "CtrlSliding": 0x113,
     "SetPoints": 0x200,
     "PlantCommand": 0x201,
+    "SetPointsAuth": 0x202,
+    "PlantCommandAuth": 0x203,
 }
 SENDERS = {
     "PlantTemps": "PLANT",
@@ -53,6 +57,8 @@ SENDERS = {
     "CtrlSliding": "CONTROLLER",
     "SetPoints": "OPERATOR",
     "PlantCommand": "OPERATOR",
+    "SetPointsAuth": "OPERATOR",
+    "PlantCommandAuth": "OPERATOR",
 }
 NIBBLE_FIELDS = {
     "PlantTemps": "SensorStatus",
@@ -83,7 +89,8 @@ def test_frames_ids_senders_and_cycles(db: cantools.database.can.Database) -> No
         assert m.length == 8 and not m.is_extended_frame and not m.is_fd
         assert m.senders == [SENDERS[m.name]]
         assert m.cycle_time == CYCLES_MS[m.name], m.name
-        assert m.send_type == ("NoMsgSendType" if m.name == "PlantCommand" else "Cyclic")
+        event = m.name in ("PlantCommand", "SetPointsAuth", "PlantCommandAuth")
+        assert m.send_type == ("NoMsgSendType" if event else "Cyclic")
         assert m.comment, m.name
 
 

@@ -85,23 +85,68 @@ def test_interlock_latches_whatever_the_commands_say_until_reset() -> None:
     assert s.update(0.25, cmd(4, 0.25), X, PlantCommandCode.RESET_WATCHDOG).u == (0.0, 0.0)
     # no watchdog trip while latched, however long
     assert s.update(5.0, None, X).mode is PlantMode.INTERLOCK and s.trips == 0
+    # no live controller (its last command is 4.85 s old): the reset is refused
     a = s.update(5.1, cmd(4, 0.25), X, PlantCommandCode.RESET_INTERLOCK)
+    assert a.transitions == () and a.mode is PlantMode.INTERLOCK and a.u == (0.0, 0.0)
+    assert a.refused is not None and "4.850 s old" in a.refused and s.resets_refused == 1
+    # a live running controller: taken, but the command from before the reset heats nothing
+    a = s.update(5.2, cmd(5, 5.19, (300.0, 400.0)), X, PlantCommandCode.RESET_INTERLOCK)
     assert modes(a.transitions) == [(PlantMode.INTERLOCK, PlantMode.RUNNING, "interlock reset")]
-    # the reset gives a fresh watchdog window: the last command is old but still applied
-    assert a.u == (100.0, 200.0) and s.mode is PlantMode.RUNNING
-    assert s.update(6.05, None, X).mode is PlantMode.RUNNING
-    assert s.update(6.15, None, X).mode is PlantMode.WATCHDOG_TRIPPED
+    assert a.refused is None and a.u == (0.0, 0.0) and s.mode is PlantMode.RUNNING
+    assert s.update(5.21, cmd(5, 5.19, (300.0, 400.0)), X).u == (0.0, 0.0)  # the same frame
+    assert s.update(5.22, cmd(6, 5.215, (310.0, 410.0)), X).u == (310.0, 410.0)  # a new one
+    # the reset gave a fresh watchdog window
+    assert s.update(6.2, None, X).mode is PlantMode.RUNNING
+    assert s.update(6.3, None, X).mode is PlantMode.WATCHDOG_TRIPPED
 
 
-def test_interlock_reset_before_any_controller_returns_to_holding() -> None:
+def test_interlock_reset_needs_the_margin_below_the_threshold() -> None:
+    s = safety(reset_margin=50.0)
+    s.update(0.0, cmd(1, 0.0), X)
+    s.update(0.1, cmd(2, 0.1), (1200.5, 700.0))
+    assert s.mode is PlantMode.INTERLOCK
+    # below the threshold, but not by the margin: refused, latched, no second trip
+    a = s.update(0.2, cmd(3, 0.2), (1160.0, 700.0), PlantCommandCode.RESET_INTERLOCK)
+    assert a.mode is PlantMode.INTERLOCK and a.u == (0.0, 0.0) and s.interlocks == 1
+    assert a.refused is not None and "not below 1150 K" in a.refused
+    a = s.update(0.3, cmd(4, 0.3), (1149.0, 700.0), PlantCommandCode.RESET_INTERLOCK)
+    assert a.mode is PlantMode.RUNNING and a.refused is None and s.resets_refused == 1
+
+
+def test_interlock_reset_needs_a_running_controller() -> None:
+    s = safety()
+    s.update(0.0, cmd(1, 0.0), X)
+    s.update(0.1, cmd(2, 0.1), (1300.0, 700.0))
+    for k, state in enumerate((CtrlState.WAITING, CtrlState.SAFE, CtrlState.FAULT), start=3):
+        t = 0.1 * k
+        a = s.update(t, cmd(k, t, state=state), X, PlantCommandCode.RESET_INTERLOCK)
+        assert a.mode is PlantMode.INTERLOCK
+        assert a.refused == "no command from a running controller"
+    assert s.resets_refused == 3
+
+
+def test_only_a_running_controllers_frames_heat() -> None:
+    """A frame that says SAFE, FAULT or WAITING heats nothing, whatever heat it carries."""
+    s = safety()
+    assert s.update(0.0, cmd(1, 0.0), X).u == (100.0, 200.0)
+    for k, state in enumerate((CtrlState.SAFE, CtrlState.FAULT, CtrlState.WAITING), start=2):
+        t = 0.01 * k
+        a = s.update(t, cmd(k, t, (400_000.0, 400_000.0), state=state), X)
+        assert a.u == (0.0, 0.0) and a.mode is PlantMode.RUNNING
+    assert s.update(0.05, cmd(5, 0.05, (1.0, 2.0)), X).u == (1.0, 2.0)
+
+
+def test_interlock_reset_before_any_controller_is_refused() -> None:
     s = safety()
     s.update(0.0, None, (1300.0, 700.0))
     assert s.mode is PlantMode.INTERLOCK and s.update(0.1, None, X).u == (0.0, 0.0)
     a = s.update(0.2, None, X, PlantCommandCode.RESET_INTERLOCK)
-    assert a.mode is PlantMode.HOLDING and a.u == HOLD
-    # still too hot: the reset is undone at once
+    assert a.mode is PlantMode.INTERLOCK and a.u == (0.0, 0.0)
+    assert a.refused == "no command from a running controller"
+    # still too hot: refused for that, latched once
     a = s.update(0.3, None, (1300.0, 700.0), PlantCommandCode.RESET_INTERLOCK)
-    assert a.mode is PlantMode.INTERLOCK and s.interlocks == 2
+    assert a.mode is PlantMode.INTERLOCK and s.interlocks == 1
+    assert a.refused is not None and "not below" in a.refused
 
 
 def test_reset_interlock_outside_an_interlock_does_nothing() -> None:

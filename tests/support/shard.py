@@ -19,6 +19,7 @@ FILE_WEIGHT_S = {
     "test_telemetry_isolation.py": 240.0,
     "test_campaign.py": 150.0,
     "test_rig.py": 125.0,
+    "test_any_controller.py": 110.0,
     "test_multihost.py": 40.0,
     "test_emulator.py": 25.0,
 }

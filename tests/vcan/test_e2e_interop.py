@@ -188,7 +188,8 @@ def test_heatcmd_protected_by_autosar_e2e_is_accepted_by_the_emulator(
             modes = [(e["from"], e["to"]) for e in emu.events("mode")]
     finally:
         bus.shutdown()
-    assert summary["rx_ok"] == n, summary
+    # The first two confirm the sequence (the E2E state machine's start-up): not used.
+    assert (summary["rx_ok"], summary["rx_ignored"]) == (n - 2, 2), summary
     assert summary["rx_bad_crc"] == summary["rx_bad_counter"] == 0, summary
     assert modes and modes[0] == ("HOLDING", "RUNNING"), modes
 
@@ -216,7 +217,8 @@ def test_plant_frames_protected_by_autosar_e2e_take_the_controller_out_of_waitin
                 while (msg := bus.recv(0.0)) is not None:
                     if msg.arbitration_id == BY_NAME["HeatCmd"].frame_id:
                         heat.append(msg)
-                time.sleep(max(0.0, t0 + 0.01 * (i + 1) - time.monotonic()))
+                # at least 2 ms apart: a burst to catch up would be EARLY (hil.protocol.e2e_sm)
+                time.sleep(max(0.002, t0 + 0.01 * (i + 1) - time.monotonic()))
             summary = ctl.stop()
             states = [(e["from"], e["to"]) for e in ctl.events("state")]
     finally:

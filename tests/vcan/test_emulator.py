@@ -151,7 +151,9 @@ def test_cansend_heatcmd_moves_the_delivered_heat_then_the_watchdog_cuts_it(
             rec.close()
     tr = emu.trace()
     t, u1, u2, mode, w1 = tr["t"], tr["u1"], tr["u2"], tr["mode"], tr["w1"]
-    assert summary["rx_ok"] == n and summary["rx_bad_crc"] == summary["rx_bad_counter"] == 0
+    # The first two confirm the sequence (the E2E state machine's start-up): not used.
+    assert (summary["rx_ok"], summary["rx_ignored"]) == (n - 2, 2)
+    assert summary["rx_bad_crc"] == summary["rx_bad_counter"] == 0
 
     cmds = rec.decoded("HeatCmd")
     assert len(cmds) == n
@@ -335,13 +337,14 @@ def test_fuzzed_bus_never_applies_a_command_and_every_frame_is_accounted_for(
     assert counted + drops == sent, report
     if sock is not None:
         assert drops == drops1, "no drop while the sender waits on the receiver's queue"
-        # So each kind of crafted frame reached the checks, many times over.
+        # So each kind of crafted frame reached the checks, many times over.  (Not
+        # rx_ok and rx_out_of_range: in a random stream the E2E state machine rejects
+        # nearly every frame before the range check; their exact counts are in
+        # tests/host/test_emulator_virtual.py.)
         for k in (
-            "rx_ok",
             "rx_bad_crc",
             "rx_bad_counter",
             "rx_bad_length",
-            "rx_out_of_range",
             "rx_ignored",
             "rx_unknown",
         ):

@@ -171,7 +171,9 @@ def fuzz_frames(n: int = FUZZ_FRAMES, *, seed: int = 20240611) -> dict[str, Any]
     frames = crafted_frames(codec, random.Random(seed), n)
     channel = f"fuzz-{uuid.uuid4().hex[:8]}"
     emu_bus = can.Bus(interface="virtual", channel=channel)
-    tx = can.Bus(interface="virtual", channel=channel)
+    # no timestamps (0): each frame meets every check but the E2E arrival-time one (a
+    # burst of frames microseconds apart would all be EARLY: hil.protocol.e2e_sm)
+    tx = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     stop = StopFlag()
     emu = Emulator(
         scenario=sc,

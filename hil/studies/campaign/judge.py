@@ -11,9 +11,12 @@ JSON report of its ``hil up``, in named steps:
 - :func:`commands`: applied heat that only a rejected frame carried
   (``invalid_applied``), or that no frame on the wire carried (``unverified``);
 - :func:`detection`: the first change of the controller's state/fault code (its
-  ``state`` events) or of the plant's mode (trace) after the fault starts, and how
-  fast; a watchdog trip with how long the plant went without a command (its
-  ``watchdog_trip`` event);
+  ``state`` events; a controller that is not the built-in one: the CtrlState of its
+  HeatCmd frames and the FaultCode of its CtrlStatus frames in the tap's log) or of
+  the plant's mode (trace) after the fault starts, and how fast; a watchdog trip with
+  how long the plant went without a command (its ``watchdog_trip`` event);
+- :func:`wire`: the controller's timing on the wire (the tap's), beside its own where
+  it reports one;
 - :func:`recovery`: the worst |ΔT - ΔT of the baseline| from the fault's start, and
   the time from its end until ΔT stays within ``RECOVERY_TOL_K`` of the baseline with
   the plant RUNNING to the end of the run;
@@ -32,6 +35,7 @@ import numpy as np
 
 from hil.faults.spec import SUPERVISOR_KINDS, FaultSpec, parse_fault
 from hil.protocol.enums import CtrlState, FaultCode, PlantMode
+from hil.recording.buslog import read_bus_log, run_bus_logs
 from hil.recording.rrd import rrd_verify
 from hil.studies.campaign.plan import DETECT_EARLY_S, DETECT_WINDOW_S, RECOVERY_TOL_K
 from hil.studies.rundir import (
@@ -247,15 +251,46 @@ def plant_detection(
     return det
 
 
+def controller_changes(
+    report: dict[str, Any], run_dir: Path, codec: Any
+) -> list[tuple[float, str, str]]:
+    """(plant time, state, fault) of the controller's changes: the built-in one's
+    ``state`` events, any other's from the wire (:meth:`WireLog.transitions`)."""
+    if report.get("controller_kind", "builtin") == "builtin":
+        return controller_transitions(run_dir)
+    return read_bus_log(run_bus_logs(run_dir), codec).transitions()
+
+
+def wire(report: dict[str, Any]) -> dict[str, Any]:
+    """The controller's timing on the wire (the tap's summary) and, where the built-in
+    controller reports it, its own sensor-to-command latency beside it."""
+    res: dict[str, Any] = {"controller_kind": report.get("controller_kind", "builtin")}
+    w = report.get("wire") or (report.get("tap") or {}).get("wire")
+    if isinstance(w, dict):
+        res["wire"] = w
+    ctl = report.get("controller") or {}
+    if ctl.get("latency_p99") is not None:
+        res["controller_own_latency_p99_s"] = ctl.get("latency_p99")
+    return res
+
+
 def detection(
-    run: Trace, f: FaultSpec, run_dir: Path, injected: list[dict[str, Any]], tick_s: float
+    run: Trace,
+    f: FaultSpec,
+    run_dir: Path,
+    injected: list[dict[str, Any]],
+    tick_s: float,
+    transitions: list[tuple[float, str, str]] | None = None,
 ) -> dict[str, Any]:
-    """The first detection of the fault, by the controller or the plant (the earlier)."""
+    """The first detection of the fault, by the controller or the plant (the earlier);
+    ``transitions``: the controller's changes (default: its ``state`` events)."""
     res: dict[str, Any] = {}
     t_start, t_end, t0, lag = fault_window(f, run.cs, injected)
     if lag is not None:
         res["injection_lag_s"] = lag
-    det = controller_detection(controller_transitions(run_dir), t_start, t_end)
+    if transitions is None:
+        transitions = controller_transitions(run_dir)
+    det = controller_detection(transitions, t_start, t_end)
     if f.kind != "kill_emulator":
         i0 = int(np.searchsorted(run.tf, f.start_s))
         if i0 < run.mode.size and run.mode[i0] != RUNNING:
@@ -340,6 +375,7 @@ def analyze_run(
     if f is not None:
         res["kind"] = f.kind
     res.update(counters(report))
+    res.update(wire(report))
     tr = load_trace(run_dir)
     if tr is None or not math.isfinite(tr["control_start"]):
         res["error"] = "no emulator trace with a controlled window"
@@ -351,7 +387,8 @@ def analyze_run(
         res.update(step[0])
         violations += step[1]
     if f is not None:
-        res.update(detection(run, f, run_dir, res["injected_events"], rig.emulator.step_s))
+        changes = controller_changes(report, run_dir, codec)
+        res.update(detection(run, f, run_dir, res["injected_events"], rig.emulator.step_s, changes))
         res.update(recovery(tr, run, f, baseline, duration))
     res.update(recording(run_dir, f, footer=bool(report.get("record_footer", True))))
     res["safety_violations"] = violations

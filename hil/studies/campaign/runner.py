@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,29 @@ def run_to_run(
     }
 
 
+def controller_faults(
+    faults: list[str], controller_args: tuple[str, ...]
+) -> tuple[list[str], list[str]]:
+    """(the faults to run, those skipped): with a controller other than the built-in
+    one, the bus faults on the controller's own frames (``target=controller``), which
+    the built-in controller injects into its own sends, cannot be injected."""
+    if not controller_args or controller_args == ("--controller", "builtin"):
+        return list(faults), []
+    keep: list[str] = []
+    skipped: list[str] = []
+    for f in faults:
+        (skipped if getattr(parse_fault(f), "target", None) == "controller" else keep).append(f)
+    if skipped:
+        log.warning(
+            "campaign: %d fault(s) on the controller's own frames skipped with %s "
+            "(the built-in controller injects those itself): %s",
+            len(skipped),
+            " ".join(controller_args),
+            ", ".join(skipped),
+        )
+    return keep, skipped
+
+
 def run_bad_input(tmp: Path, *, fuzz_n: int, config_examples: int) -> dict[str, Any]:
     """The three fuzzers' results, their files in ``tmp``."""
     tmp.mkdir(parents=True, exist_ok=True)
@@ -85,9 +109,17 @@ def run_campaign(
     fuzz_n: int = FUZZ_FRAMES,
     config_examples: int = CONFIG_EXAMPLES,
     where: str = "",
+    controller_args: tuple[str, ...] = (),
+    dispatch: Callable[[list[str], Path, list[str], dict[str, Any]], list[dict[str, Any]]]
+    | None = None,
 ) -> dict[str, Any]:
     """The campaign's result: ``baseline``, ``faults`` (one judged run each),
-    ``run_to_run``, ``bad_input``, every ``violations`` and the ``meta``; runs in ``out``."""
+    ``run_to_run``, ``bad_input``, every ``violations`` and the ``meta``; runs in ``out``.
+    ``controller_args``: ``hil up``'s ``--controller KIND`` or ``--controller-cmd CMD``
+    for every run (a fault injected by the built-in controller itself is then skipped).
+    ``dispatch`` runs the fault runs elsewhere (names, out, faults, run_up's options ->
+    their reports in order; :class:`hil.studies.distributed.CampaignDispatch`).
+    """
     from hil.config.dbc import load_codec
     from hil.config.schema import load_rig
 
@@ -97,7 +129,9 @@ def run_campaign(
     codec = load_codec(rig, config)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
+    faults, skipped = controller_faults(faults, controller_args)
     run: dict[str, Any] = {
+        "up_args": controller_args,
         "scenario": scenario,
         "duration": duration,
         "speed": speed,
@@ -114,8 +148,10 @@ def run_campaign(
     }
     if baseline is not None and (rr_ := run_to_run(out, faults, baseline, **run)) is not None:
         result["run_to_run"] = rr_
+    names = [f"{i:02d}-{fault.split(':')[0]}" for i, fault in enumerate(faults, 1)]
+    reps = dispatch(names, out, faults, run) if dispatch is not None else None
     for i, fault in enumerate(faults, 1):
-        rep = run_up(f"{i:02d}-{fault.split(':')[0]}", out, faults=[fault], **run)
+        rep = reps[i - 1] if reps is not None else run_up(names[i - 1], out, faults=[fault], **run)
         r = analyze_run(rep, fault, rig=rig, codec=codec, baseline=baseline, duration=duration)
         result["faults"].append(r)
         log.info(
@@ -143,6 +179,8 @@ def run_campaign(
         "where": where,
         "wall_s": time.monotonic() - t0,
         "faults": faults,
+        "controller": " ".join(controller_args) or "--controller builtin",
+        "skipped_faults": skipped,
         "recovery_tol_K": RECOVERY_TOL_K,
         "interlock_dT_K": rig.emulator.interlock_dT_K,
         "heat_rating_W": [list(rig.emulator.heat_min_W), list(rig.emulator.heat_max_W)],
