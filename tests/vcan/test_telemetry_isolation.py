@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from hil.recording.review import read_scalars
+from hil.recording.rrd import partial_path
 from plant_emulator.safety import PlantMode
 from tests.support import rigproc
 from tests.support.uprun import (
@@ -400,10 +401,13 @@ def test_restarted_recorder_resumes_recording(kill_run: KillRun, tmp_path: Path)
     tp = d["/plant/state/dT1"][0]
     tc, st = d["/controller/state/state"]
     end = rigproc.control_end(k.ctl, SPAN5)
-    # The killed file: no footer, but what was flushed (every --flush-s) is there.
+    # The killed file: it says it is partial (never renamed to its name), has no footer,
+    # but what was flushed (every --flush-s) is there.
+    killed = partial_path(k.rec1)
+    assert killed.exists() and not k.rec1.exists(), sorted(p.name for p in k.rec1.parent.iterdir())
     fixed = tmp_path / "first-fixed.rrd"
     opt = subprocess.run(
-        [str(RERUN), "rrd", "optimize", str(k.rec1), "-o", str(fixed)],
+        [str(RERUN), "rrd", "optimize", str(killed), "-o", str(fixed)],
         capture_output=True,
         text=True,
         env=ENV,
