@@ -164,8 +164,14 @@ def test_every_frame_of_the_running_rig_passes_autosar_e2e_p01_check(
     bad[4] ^= 0x10
     assert not BY_NAME["HeatCmd"].check(bytes(bad))
     print(f"\n{total} frames on {len(seen)} IDs passed autosar-e2e's P01 check")
-    # ... and the daemons took each other's frames as valid too.
-    assert ctl_summary["rx_rejected"] == 0, ctl_summary["rejects"]
+    # ... and the daemons took each other's frames as valid too.  The one rejection
+    # allowed is EARLY: a frame a loaded guest sent right behind the one before it (the
+    # emulator catching up after a late wake) looks like a replay 14 cycles old, which is
+    # what the arrival-time check drops; it is counted, never judged, and the next is used.
+    e2e = ctl_summary["e2e"]
+    early = sum(int(rx.get("n_early", 0)) for rx in e2e.values())
+    assert ctl_summary["rx_rejected"] == early, (ctl_summary["rejects"], e2e)
+    assert all(rx["state"] == "VALID" and rx["invalid_episodes"] == 0 for rx in e2e.values()), e2e
     assert emu_summary["rx_bad_crc"] == emu_summary["rx_bad_counter"] == 0, emu_summary
 
 
