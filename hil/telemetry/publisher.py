@@ -80,6 +80,9 @@ class Telemetry:
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._abort = False
+        # A put under way (a stuck link blocks it); settled by close when it never returns.
+        self._in_flight = False
+        self._settled = False
         self._closed = False
         self._seq: dict[str, int] = {}
         self._last_t = 0.0
@@ -182,6 +185,11 @@ class Telemetry:
             left = len(self._queue)
             self._queue.clear()
             self.lost += left
+            if self._thread is not None and self._thread.is_alive() and self._in_flight:
+                # The put a stuck link blocks: lost as far as this close can tell, so the
+                # counts add up now, not whenever (if ever) the put returns.
+                self.lost += 1
+                self._settled = True
         if self._thread is not None and self._thread.is_alive():
             # Still in a put that a stuck link blocks (up to wait_before_close).  Its
             # publisher cannot be undeclared meanwhile ("Already borrowed"): the
@@ -336,12 +344,21 @@ class Telemetry:
                 "declare", "telemetry %s/%s: no publisher, sample dropped", self.source, stream
             )
             return
+        with self._lock:
+            self._in_flight = True
         try:
             pub.put(payload)
         except zenoh.ZError as exc:
+            with self._lock:
+                self._in_flight = False
+                if self._settled:  # close already counted it lost
+                    return
             self._lost("put", "telemetry %s/%s: put failed, dropped: %s", self.source, stream, exc)
             return
-        self.published += 1
+        with self._lock:
+            self._in_flight = False
+            if not self._settled:  # else close already counted it lost
+                self.published += 1
 
     def _publisher(self, stream: str) -> zenoh.Publisher | None:
         with self._lock:
