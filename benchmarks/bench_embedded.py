@@ -48,7 +48,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -59,6 +58,8 @@ from loop_common import (  # a sibling module, not a package
     have_socketcan,
     machine_info,
     print_machine,
+    running_commands,
+    stop_process,
     write_json_out,
 )
 
@@ -99,17 +100,6 @@ def _wait_file(path: Path, proc: subprocess.Popen[bytes], timeout: float) -> Non
         if time.monotonic() > end:
             raise RuntimeError(f"{path.name} not written within {timeout:.0f} s")
         time.sleep(0.05)
-
-
-def _stop(proc: subprocess.Popen[bytes], timeout: float = 20.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
 
 
 def _summary(path: Path) -> dict[str, Any]:
@@ -257,7 +247,7 @@ class PlayedPlant:
         self.proc = subprocess.Popen([str(player(workdir)), channel, repr(period), str(table)])
 
     def stop(self) -> None:
-        _stop(self.proc)
+        stop_process(self.proc)
 
 
 def one_run(
@@ -275,43 +265,17 @@ def one_run(
     d = workdir / f"{kind}-{speed:g}-{plant}"
     d.mkdir(parents=True, exist_ok=True)
     common = ["--scenario", SCENARIO, "--speed", f"{speed:g}", "--channel", channel]
-    emu_cmd = [
-        *hil_cmd,
-        "--log-level",
-        "WARNING",
-        "emulator",
-        "--no-telemetry",
-        *common,
-        "--ready-file",
-        str(d / "emu.ready"),
-        "--summary",
-        str(d / "emu.json"),
-    ]
+
+    def files(name: str) -> list[str]:  # the ready file and the summary of process ``name``
+        return ["--ready-file", str(d / f"{name}.ready"), "--summary", str(d / f"{name}.json")]
+
+    quiet = [*hil_cmd, "--log-level", "WARNING"]
+    emu_cmd = [*quiet, "emulator", "--no-telemetry", *common, *files("emu")]
     if kind == "builtin":
-        ctl_cmd = [
-            *hil_cmd,
-            "--log-level",
-            "WARNING",
-            "controller",
-            "--no-telemetry",
-            *common,
-            "--ready-file",
-            str(d / "ctl.ready"),
-            "--summary",
-            str(d / "ctl.json"),
-        ]
+        ctl_cmd = [*quiet, "controller", "--no-telemetry", *common, *files("ctl")]
     else:
         params = write_params(load_scenario(SCENARIO), load_rig(), d / "embedded.params")
-        ctl_cmd = [
-            str(build().program),
-            "--params",
-            str(params),
-            *common[2:],
-            "--ready-file",
-            str(d / "ctl.ready"),
-            "--summary",
-            str(d / "ctl.json"),
-        ]
+        ctl_cmd = [str(build().program), "--params", str(params), *common[2:], *files("ctl")]
     temps_id, heat_id = codec.frame_id("PlantTemps"), codec.frame_id("HeatCmd")
     listener = Candump if shutil.which("candump") else Receiver
     rx = listener(channel, [temps_id, heat_id], keep_data=[heat_id])
@@ -334,25 +298,14 @@ def one_run(
             cpu1, w1 = _cpu_s(ctl.pid), time.time()
         finally:
             if ctl is not None:
-                _stop(ctl)
+                stop_process(ctl)
             if plant == "emulator":
-                _stop(emu)
+                stop_process(emu)
             else:
                 emu.stop()
             rx.stop()
     cs, es = _summary(d / "ctl.json"), _summary(d / "emu.json")
-    hsel = np.flatnonzero(rx.fid == heat_id)
-    running = np.array(
-        [
-            codec.decode_unchecked(
-                can.Message(arbitration_id=heat_id, is_extended_id=False, dlc=8, data=rx.data[i])
-            ).signals["CtrlState"]
-            == 1
-            for i in hsel
-        ],
-        dtype=bool,
-    )
-    th = rx.ts[hsel][running] if running.size else np.zeros(0)
+    th = running_commands(rx, codec, heat_id)
     th = th[(th >= w0) & (th <= w1)]
     period = 1.0 / load_scenario(SCENARIO).design.rate_hz / speed
     wt = wire_timing(th, rx.of(temps_id), period_s=period, window=(w0, w1))

@@ -30,7 +30,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -44,6 +43,8 @@ from loop_common import (
     machine_info,
     pct,
     print_machine,
+    running_commands,
+    stop_process,
     write_json_out,
 )
 
@@ -65,14 +66,7 @@ def _wait_file(path: Path, proc: subprocess.Popen, timeout: float) -> None:
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
+    return stop_process(proc, signal.SIGINT, timeout)
 
 
 def wire_latency(tp: np.ndarray, th: np.ndarray) -> tuple[np.ndarray, int]:
@@ -93,19 +87,7 @@ def _wire(
 ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
     """Wire latency from the tap: PlantTemps -> next HeatCmd sent while RUNNING
     (CtrlState decoded with the codec's passive tap, not from an assumed layout)."""
-    hsel = np.flatnonzero(rx.fid == heat_id)
-    running = np.array(
-        [
-            codec.decode_unchecked(
-                can.Message(arbitration_id=heat_id, is_extended_id=False, dlc=8, data=rx.data[i])
-            ).signals["CtrlState"]
-            == 1
-            for i in hsel
-        ],
-        dtype=bool,
-    )
-    th_all = rx.ts[hsel]
-    th = np.sort(th_all[running]) if running.size else np.zeros(0)
+    th = running_commands(rx, codec, heat_id)
     tp = rx.of(temps_id)
     if th.size:
         tp = tp[(tp >= th[0] - 1.0 / rate) & (tp <= th[-1])]

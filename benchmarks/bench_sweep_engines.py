@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_sweep_engines.py                 # all (~10 min)
     .venv/bin/python benchmarks/bench_sweep_engines.py --only engines  # 10,000: ~1 min
+    .venv/bin/python benchmarks/bench_sweep_engines.py --only overhead # 100,000: ~5 min
     .venv/bin/python benchmarks/bench_sweep_engines.py --only scaling --max-n 100000
 
 paper-set2, c ~ U[772, 1127], 200 s at 100 Hz per variant (20,001 samples).
@@ -10,8 +11,15 @@ paper-set2, c ~ U[772, 1127], 200 s at 100 Hz per variant (20,001 samples).
   process, then the compiled loop on a local cluster of 2 worker processes.
   Targets: compiled >= 3x the numpy throughput; 10,000 variants < 8 s wall with
   both cores (the cluster's start-up is shown apart: a user's cluster is already up).
-- overhead: 100,000 variants, compiled, one process vs the local cluster of 2: the
-  distributed overhead is 2 x (cluster wall) / (one-process wall) - 1, target < 10 %.
+- overhead: 100,000 variants (``--samples``), compiled, in the same blocks of 5,000:
+  one process, a local cluster of ONE worker process and the local cluster of 2.  The
+  distributed overhead is (1-worker cluster wall) / (one-process wall) - 1, target
+  < 10 %: the same work on one core each way, so what is left is Dask's (tasks,
+  transfers, the gather).  The 2 workers' speed-up (one-process wall) / (2-worker
+  wall) is printed apart, as the scaling on this machine: 2x needs two free cores,
+  which shared vCPUs do not give.  The former figure, 2 x (2-worker wall) /
+  (one-process wall) - 1, is printed beside them; it takes that missing scaling for
+  overhead.
 - scaling: 10^3 .. --max-n variants on the local cluster, variants/s, variants/s per
   core and the client's peak RSS (a sweep keeps per-variant results, never traces).
 
@@ -23,8 +31,10 @@ load it from numba's cache.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import resource
 import time
+import warnings
 
 import numpy as np
 
@@ -96,16 +106,39 @@ def bench_engines(client: object, n: int) -> None:
 
 
 def bench_overhead(client: object, n: int) -> None:
+    """One process, a local cluster of one worker and ``client``'s of two, on the same
+    variants in the same blocks: the distributed overhead and the scaling, apart."""
     sc = load_scenario("paper-set2")
     p = _params(n, seed=1)
-    a, t1 = _timed(sweep.run_sweep, sc, p, engine="compiled")
-    b, t2 = _timed(distributed.run_sweep, client, sc, p, engine="compiled")
-    over = 2.0 * t2 / t1 - 1.0
-    print(f"\n{n} variants, compiled: one process {t1:.1f} s, local cluster of 2 {t2:.1f} s")
+    block = min(distributed.DEFAULT_BLOCK, max(1, n // 4))
+    a, t1 = _timed(sweep.run_sweep, sc, p, engine="compiled", block=block)
+    with contextlib.ExitStack() as stack:
+        with warnings.catch_warnings():  # its HTTP port: the 2-worker cluster holds 8787
+            warnings.simplefilter("ignore", UserWarning)
+            one = stack.enter_context(distributed.connect("local:1"))
+        one.wait_for_workers(1)
+        one.run(distributed.warm, sc, "compiled")
+        b, tc1 = _timed(distributed.run_sweep, one, sc, p, engine="compiled", block=block)
+    c, tc2 = _timed(distributed.run_sweep, client, sc, p, engine="compiled", block=block)
+    over = tc1 / t1 - 1.0
+    scale = t1 / tc2
+    former = 2.0 * tc2 / t1 - 1.0
     print(
-        f"distributed overhead 2 x {t2:.1f} / {t1:.1f} - 1 = {over * 100:+.1f} %  "
-        f"[target < {TARGET_OVERHEAD * 100:g} %: {_ok(over < TARGET_OVERHEAD)}]; "
-        f"identical: {_same(a, b)}"
+        f"\n{n} variants, compiled, blocks of {block}: one process {t1:.1f} s, local "
+        f"cluster of 1 worker {tc1:.1f} s, of 2 workers {tc2:.1f} s"
+    )
+    print(
+        f"distributed overhead, 1 worker vs 1 process: {tc1:.1f} / {t1:.1f} - 1 = "
+        f"{over * 100:+.1f} %  [target < {TARGET_OVERHEAD * 100:g} %: "
+        f"{_ok(over < TARGET_OVERHEAD)}]; identical: {_same(a, b)}"
+    )
+    print(
+        f"scaling on this machine, 2 workers vs 1 process: {t1:.1f} / {tc2:.1f} = "
+        f"{scale:.2f}x (2x takes two free cores); identical: {_same(a, c)}"
+    )
+    print(
+        f"former formula 2 x {tc2:.1f} / {t1:.1f} - 1 = {former * 100:+.1f} % (assumes two "
+        "free cores: the scaling the machine lacks counted as overhead)"
     )
 
 
@@ -128,7 +161,12 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--only", choices=["engines", "overhead", "scaling"])
-    ap.add_argument("--samples", type=int, default=10_000)
+    ap.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="variants of engines (default 10,000) and of overhead (default 100,000)",
+    )
     ap.add_argument("--max-n", type=int, default=1_000_000)
     args = ap.parse_args()
     tune_malloc()
@@ -139,9 +177,9 @@ def main() -> None:
         client.run(distributed.warm, load_scenario("paper-set2"), "compiled")
         print(f"local cluster of 2 workers up (and warm) in {time.perf_counter() - t0:.1f} s")
         if args.only in (None, "engines"):
-            bench_engines(client, args.samples)
+            bench_engines(client, args.samples or 10_000)
         if args.only in (None, "overhead"):
-            bench_overhead(client, 100_000)
+            bench_overhead(client, args.samples or 100_000)
         if args.only in (None, "scaling"):
             bench_scaling(client, args.max_n)
 

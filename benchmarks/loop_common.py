@@ -15,9 +15,11 @@ import os
 import platform
 import signal
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -186,6 +188,38 @@ class Receiver:
     def of(self, frame_id: int, t0: float = -math.inf, t1: float = math.inf) -> np.ndarray:
         sel = (self.fid == frame_id) & (self.ts >= t0) & (self.ts <= t1)
         return np.sort(self.ts[sel])
+
+
+def running_commands(rx: Any, codec: Any, heat_id: int) -> np.ndarray:
+    """The kernel receive times (sorted) of the HeatCmd frames ``rx`` kept the data of
+    whose CtrlState is RUNNING, decoded with the codec's passive tap (not from an
+    assumed layout)."""
+    hsel = np.flatnonzero(rx.fid == heat_id)
+    running = np.array(
+        [
+            codec.decode_unchecked(
+                can.Message(arbitration_id=heat_id, is_extended_id=False, dlc=8, data=rx.data[i])
+            ).signals["CtrlState"]
+            == 1
+            for i in hsel
+        ],
+        dtype=bool,
+    )
+    return np.sort(rx.ts[hsel][running]) if running.size else np.zeros(0)
+
+
+def stop_process(
+    proc: subprocess.Popen[bytes], sig: int = signal.SIGTERM, timeout: float = 20.0
+) -> int:
+    """Stop ``proc`` with ``sig``, killed after ``timeout`` s; its exit status."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
 
 
 # ----------------------------------------------------------------------------- options and output

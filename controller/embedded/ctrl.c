@@ -67,17 +67,46 @@ void kh_ctrl_init(kh_ctrl *c, const kh_params *p, double speed, double duration_
     }
 }
 
-static void send(kh_ctrl *c, const kh_io *io, uint32_t id, const uint8_t data[8])
+static void tx_failed(kh_ctrl *c, uint32_t id)
 {
-    if (io->send(io->ctx, id, data) == 0) {
-        c->tx_frames++;
-        return;
-    }
     c->tx_errors++;
     if (c->tx_errors == 1 || c->tx_errors == 10 || c->tx_errors == 100 ||
         c->tx_errors % 10000 == 0) {
         fprintf(stderr, "embedded controller: send of 0x%03X failed (%lld so far)\n",
                 (unsigned)id, (long long)c->tx_errors);
+    }
+}
+
+/* Sends the queued frames; each one that did not go is counted as a send error. */
+static void tx_flush(kh_ctrl *c, const kh_io *io)
+{
+    int32_t i, went;
+    if (io->flush == NULL || c->n_queued == 0) {
+        c->n_queued = 0;
+        return;
+    }
+    went = io->flush(io->ctx);
+    for (i = 0; i < c->n_queued; i++) {
+        if (i < went) {
+            c->tx_frames++;
+        } else {
+            tx_failed(c, c->tx_queued[i]);
+        }
+    }
+    c->n_queued = 0;
+}
+
+static void send(kh_ctrl *c, const kh_io *io, uint32_t id, const uint8_t data[8])
+{
+    if (io->flush != NULL && c->n_queued == KH_TX_BATCH) {
+        tx_flush(c, io);
+    }
+    if (io->send(io->ctx, id, data) != 0) {
+        tx_failed(c, id);
+    } else if (io->flush != NULL) {
+        c->tx_queued[c->n_queued++] = id;
+    } else {
+        c->tx_frames++;
     }
 }
 
@@ -199,15 +228,17 @@ void kh_ctrl_step(kh_ctrl *c, const kh_io *io, int64_t index, double now, double
     report(c, d, t);
     *rx_temps = (d->controlled && in.has_temps && fresh) ? rx->arrived[KH_PLANT_TEMPS] : -1.0;
 
-    /* write */
+    /* write: HeatCmd first, then the status frames, in one flush; the clock read after
+     * it is both the command's latency and the cycle's end (main.c) */
     id = kh_pack_heat_cmd(&c->tx, d->state, d->u[0], d->u[1], data);
     send(c, io, id, data);
-    if (in.has_temps && fresh && d->state == KH_RUNNING) {
-        kh_stats_add(&c->latency,
-                     (io->clock ? io->clock(io->ctx) : now) - rx->arrived[KH_PLANT_TEMPS]);
-    }
     if (index % c->status_every == 0) {
         send_status(c, io, d);
+    }
+    tx_flush(c, io);
+    c->sent_at = io->clock ? io->clock(io->ctx) : now;
+    if (in.has_temps && fresh && d->state == KH_RUNNING) {
+        kh_stats_add(&c->latency, c->sent_at - rx->arrived[KH_PLANT_TEMPS]);
     }
     if (c->duration_s >= 0.0 && c->modes.has_t0 && t - c->modes.t0 >= c->duration_s) {
         c->stop = 1;
@@ -224,4 +255,5 @@ void kh_ctrl_final_safe(kh_ctrl *c, const kh_io *io)
     send(c, io, id, data);
     memset(&none, 0, sizeof none);
     send_status(c, io, &none);
+    tx_flush(c, io);
 }

@@ -145,6 +145,7 @@ static int run_replay(const kh_params *p, const char *path, double speed)
     }
     io.recv = replay_recv;
     io.send = replay_send;
+    io.flush = NULL;
     io.clock = NULL;
     io.ctx = &r;
     kh_ctrl_init(&c, p, speed, -1.0, 0.0);
@@ -300,6 +301,7 @@ static int run_bus(const kh_params *p, const char *channel, double speed, double
                 realigned = 1;
             }
         }
+        end = c.sent_at; /* read once, after the cycle's frames went */
         if (!ready_done) {
             ready_done = 1;
             if (ready != NULL) {
@@ -311,8 +313,8 @@ static int run_bus(const kh_params *p, const char *channel, double speed, double
             }
             fprintf(stderr, "embedded controller ready: %g Hz (sim), speed %g, on %s\n",
                     p->rate_hz, speed, channel);
+            end = kh_monotonic();
         }
-        end = kh_monotonic();
         kh_stats_add(&ls.compute, end - wake);
         if (!realigned) {
             double nxt = due + period;

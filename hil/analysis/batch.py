@@ -6,7 +6,9 @@ fails), with :class:`plant_emulator.model.batch.BatchPlant` and
 :class:`controller.law.batch.BatchSMC` in place of the scalar plant and law.  The
 metrics are accumulated as it runs (:mod:`hil.analysis.accumulate`).  Each variant may
 have its own heat limits, transport delay and sensor noise (:mod:`hil.analysis.noise`:
-the law reads the noisy temperatures, the metrics the true ones).  Pure: no I/O.
+the law reads the noisy temperatures, the metrics the true ones).  :func:`unpack` turns
+a sweep's parameter arrays into the law, plants and noise streams once, for this loop
+and the compiled one (:mod:`hil.analysis.compiled`).  Pure: no I/O.
 """
 
 from __future__ import annotations
@@ -14,20 +16,21 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import numpy as np
 from numpy.typing import NDArray
 
 from controller.law.batch import BatchOutput, BatchSMC, safe_command_batch
 from hil.analysis import build
-from hil.analysis.accumulate import Accumulators, Bools, Timeline
+from hil.analysis.accumulate import Accumulators, BatchMetrics, Bools, Timeline
 from hil.analysis.metrics import DIVERGENCE_LIMIT_K, METRIC_KEYS
 from hil.analysis.noise import normal_pairs, stream_keys
-from hil.analysis.simulation import check_design
+from hil.analysis.simulation import TRACES, check_design
 from hil.analysis.variants import variant_kiln
 from hil.config.schema import Scenario
 from plant_emulator.model.batch import BatchPlant
+from plant_emulator.model.kiln import ActuatorParams
 
 Arr = NDArray[np.float64]
 
@@ -51,6 +54,25 @@ class BatchRun:
     inexact: Bools
     traces: dict[str, Arr] | None = None  # (samples, N) when recorded
 
+    @classmethod
+    def of(
+        cls,
+        res: BatchMetrics,
+        feasible: Bools,
+        length: NDArray[np.int64],
+        traces: dict[str, Arr] | None = None,
+    ) -> BatchRun:
+        """The run from its accumulated metrics, feasibility and lengths."""
+        return cls(
+            metrics=res.metrics,
+            missing=res.missing,
+            extras=res.extras,
+            feasible=feasible,
+            length=length,
+            inexact=res.inexact,
+            traces=traces,
+        )
+
     def metrics_of(self, i: int) -> dict[str, float | bool | None]:
         """Variant i's metrics as the dict compute_metrics returns."""
         out: dict[str, float | bool | None] = {}
@@ -62,57 +84,74 @@ class BatchRun:
         return out
 
 
+#: The traces ``run_batch(record=True)`` keeps: simulate's (:data:`TRACES`), but the
+#: time and the references (the same for every variant) and lambda_max.
+RECORDED = tuple(k for k in TRACES if k not in ("t", "r1", "r2", "lambda_max"))
+
+
 def _recorded(
     out: BatchOutput, x1: Arr, x2: Arr, w1: Arr, w2: Arr, u1: Arr, u2: Arr
 ) -> tuple[tuple[str, Arr | float | None], ...]:
-    """The traces ``run_batch(record=True)`` keeps of one sample, by name (as simulate's)."""
-    return (
-        ("x1", x1),
-        ("x2", x2),
-        ("w1", w1),
-        ("w2", w2),
-        ("u1", u1),
-        ("u2", u2),
-        ("s1", out.s1),
-        ("s2", out.s2),
-        ("k1", out.k1),
-        ("k2", out.k2),
-        ("k10", out.k10),
-        ("k20", out.k20),
-        ("k1_min", out.k1_min),
-        ("k1_max", out.k1_max),
-        ("sigma", out.sigma),
-        ("eps", out.eps),
-    )
+    """The :data:`RECORDED` traces of one sample, by name: the plant's and the command
+    given, the law's from its output."""
+    own = {"x1": x1, "x2": x2, "w1": w1, "w2": w2, "u1": u1, "u2": u2}
+    return tuple((k, own[k] if k in own else getattr(out, k)) for k in RECORDED)
 
 
-def run_batch(
+@dataclass(frozen=True)
+class Variants:
+    """N variants unpacked from a sweep's ``params`` once, for both loops (this
+    module's and :mod:`hil.analysis.compiled`): the law over them, their plants and
+    actuators, their heat limits, delays and noise, their noise streams, the timeline."""
+
+    n: int
+    law: BatchSMC
+    plant: BatchPlant
+    act: ActuatorParams
+    p_max: tuple[Arr, Arr]
+    delay: Arr
+    sigma: Arr
+    keys: NDArray[np.uint64]
+    timeline: Timeline
+
+
+class BatchOptions(TypedDict, total=False):
+    """What both loops (:func:`run_batch`, :func:`hil.analysis.compiled.run_compiled`)
+    take beside the scenario and ``params``, handed on to :func:`unpack`.
+
+    ``force``: run an infeasible design (else InfeasibleDesign, as simulate);
+    ``max_step``: the plant's RK4 step bound (s); ``cmin``/``cmax`` arrays: each variant
+    its own design range instead of the scenario's (a study across designs: no eq. 25
+    check then); ``ids``: the variants' indices in the whole sweep and ``seed`` its seed,
+    on which alone a variant's sensor noise depends (default: 0..N-1).
+    """
+
+    force: bool
+    max_step: float
+    cmin: Arr | None
+    cmax: Arr | None
+    ids: NDArray[np.int64] | None
+    seed: int
+
+
+def unpack(
     sc: Scenario,
     params: Mapping[str, Arr],
     *,
     force: bool = False,
-    record: bool = False,
     max_step: float = 0.01,
     cmin: Arr | None = None,
     cmax: Arr | None = None,
-    progress: Callable[[int, int], None] | None = None,
     ids: NDArray[np.int64] | None = None,
     seed: int = 0,
-) -> BatchRun:
-    """The closed loop of :func:`hil.analysis.simulation.simulate` for every variant at once.
-
-    ``params`` maps every name of :data:`hil.analysis.variants.PARAMS` to an array of
-    N values.  The design is the scenario's; ``cmin``/``cmax`` arrays (optional) give
-    each variant its own design range instead (a study across designs: no eq. 25
-    check is made then).  Raises InfeasibleDesign unless ``force`` as simulate.
-    ``ids`` are the variants' indices in the whole sweep and ``seed`` its seed: the
-    sensor noise of a variant depends on them only (default: 0..N-1).
-    """
+) -> Variants:
+    """The variants of ``params``, which maps every name of
+    :data:`hil.analysis.variants.PARAMS` to an array of N values (the other arguments:
+    :class:`BatchOptions`)."""
     if not force and cmin is None and cmax is None:
         check_design(sc)
     n_var = len(params["c"])
-    smc = build.design(sc)
-    bsmc = BatchSMC(smc, cmin=cmin, cmax=cmax)
+    law = BatchSMC(build.design(sc), cmin=cmin, cmax=cmax)
     kilns = [variant_kiln(sc, params, i) for i in range(n_var)]
     taus = list(zip(params["tau_a1"].tolist(), params["tau_a2"].tolist(), strict=True))
     act = build.actuator_params(sc)
@@ -131,10 +170,33 @@ def run_batch(
         p_max=pmax if own_pmax else None,
         delay=delay if own_delay else None,
     )
-    sigma = np.asarray(params["noise"], float)
-    noisy = bool(np.any(sigma != 0.0))
-    keys = stream_keys(seed, np.arange(n_var) if ids is None else ids) if noisy else None
-    tl = Timeline.of(sc)
+    return Variants(
+        n=n_var,
+        law=law,
+        plant=plant,
+        act=act,
+        p_max=pmax,
+        delay=delay,
+        sigma=np.asarray(params["noise"], float),
+        keys=stream_keys(seed, np.arange(n_var) if ids is None else ids),
+        timeline=Timeline.of(sc),
+    )
+
+
+def run_batch(
+    sc: Scenario,
+    params: Mapping[str, Arr],
+    *,
+    record: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    **options: Unpack[BatchOptions],
+) -> BatchRun:
+    """The closed loop of :func:`hil.analysis.simulation.simulate` for every variant at once
+    (``options``: :class:`BatchOptions`); with ``record``, the traces of every sample;
+    ``progress(i, n)`` every two hundredth of the run."""
+    v = unpack(sc, params, **options)
+    n_var, bsmc, plant, sigma, tl = v.n, v.law, v.plant, v.sigma, v.timeline
+    keys = v.keys if bool(np.any(sigma != 0.0)) else None
     n, T = tl.n, tl.T
     limit = sc.design.command_limit_W
 
@@ -197,12 +259,4 @@ def run_batch(
     if record:
         traces = {k: np.stack(a) for k, a in rec.items()}
         traces["t"] = tl.tt[: next(iter(traces.values())).shape[0]]
-    return BatchRun(
-        metrics=res.metrics,
-        missing=res.missing,
-        extras=res.extras,
-        feasible=feasible,
-        length=length,
-        inexact=res.inexact,
-        traces=traces,
-    )
+    return BatchRun.of(res, feasible, length, traces)

@@ -22,15 +22,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, Unpack
 
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.law.batch import BatchSMC
-from hil.analysis import build
-from hil.analysis.accumulate import ACC_KEYS, Timeline, finish
-from hil.analysis.batch import BatchRun
+from hil.analysis.accumulate import ACC_KEYS, finish
+from hil.analysis.batch import BatchOptions, BatchRun, Variants, unpack
 from hil.analysis.metrics import DIVERGENCE_LIMIT_K
 from hil.analysis.noise import (
     GOLDEN,
@@ -43,13 +41,9 @@ from hil.analysis.noise import (
     S32,
     S48,
     TABLE,
-    stream_keys,
 )
-from hil.analysis.simulation import check_design
-from hil.analysis.variants import variant_kiln
 from hil.config.schema import Scenario
 from hil.errors import ConfigError
-from plant_emulator.model.batch import BatchPlant
 
 Arr = NDArray[np.float64]
 #: Variants run in lock step by one call of the compiled loop (its lanes: a few hundred
@@ -505,34 +499,18 @@ def compiled_loop() -> Any:
     return _COMPILED
 
 
-def _pack(
-    sc: Scenario,
-    params: Mapping[str, Arr],
-    *,
-    max_step: float,
-    cmin: Arr | None,
-    cmax: Arr | None,
-) -> tuple[Timeline, tuple[Any, ...]]:
+def _pack(sc: Scenario, v: Variants) -> tuple[Any, ...]:
     """The loop's arguments for these variants (constants of the design, plants, timeline)."""
-    n_var = len(params["c"])
-    smc = build.design(sc)
-    bs = BatchSMC(smc, cmin=cmin, cmax=cmax)
-    kilns = [variant_kiln(sc, params, i) for i in range(n_var)]
-    taus = list(zip(params["tau_a1"].tolist(), params["tau_a2"].tolist(), strict=True))
-    act = build.actuator_params(sc)
-    bp = BatchPlant(
-        kilns, params["c"].tolist(), taus, act, sc.initial.dT1, sc.initial.dT2, max_step=max_step
-    )
-    tl = Timeline.of(sc)
+    n_var, bs, bp, act, tl = v.n, v.law, v.plant, v.act, v.timeline
     T = tl.T
-    nsub = max(1, math.ceil(T / max_step - 1e-9))
+    nsub = max(1, math.ceil(T / bp.max_step - 1e-9))
     h = T / nsub
     step = tl.step
     sign = 1.0 if step is not None and step.size > 0 else -1.0
     band = 0.02 * abs(step.size) if step is not None else 0.0
     lev10 = step.before + 0.1 * step.size if step is not None else 0.0
     lev90 = step.before + 0.9 * step.size if step is not None else 0.0
-    delay = np.asarray(params["delay"], float)
+    delay = v.delay
     nring = math.ceil(float(np.max(delay, initial=0.0)) / T) + 3
     tl_i = np.array(
         [
@@ -627,39 +605,32 @@ def _pack(
             bp.IT[1],
             bp.W[0],
             bp.W[1],
-            np.asarray(params["p_max1"], float),
-            np.asarray(params["p_max2"], float),
+            v.p_max[0],
+            v.p_max[1],
             delay,
-            np.asarray(params["noise"], float),
+            v.sigma,
         ]
     )
-    return tl, (tl.tt, ref, tl_i, tl_f, law_v, law_f, law_i, pl_v, pl_f)
+    return (tl.tt, ref, tl_i, tl_f, law_v, law_f, law_i, pl_v, pl_f)
 
 
 def run_compiled(
     sc: Scenario,
     params: Mapping[str, Arr],
     *,
-    force: bool = False,
-    max_step: float = 0.01,
-    cmin: Arr | None = None,
-    cmax: Arr | None = None,
     progress: Callable[[int, int], None] | None = None,
-    ids: NDArray[np.int64] | None = None,
-    seed: int = 0,
     loop: Any = None,
+    **options: Unpack[BatchOptions],
 ) -> BatchRun:
     """:func:`hil.analysis.batch.run_batch` (without traces) on the compiled loop.
 
     ``progress(done, N)`` is called after each call of the loop (:data:`LANES` variants).
     ``loop`` replaces the compiled loop (tests pass ``_lanes`` itself: plain Python).
     """
-    if not force and cmin is None and cmax is None:
-        check_design(sc)
+    v = unpack(sc, params, **options)
     run = compiled_loop() if loop is None else loop
-    n_var = len(params["c"])
-    tl, args = _pack(sc, params, max_step=max_step, cmin=cmin, cmax=cmax)
-    keys = stream_keys(seed, np.arange(n_var) if ids is None else ids)
+    n_var, tl, keys = v.n, v.timeline, v.keys
+    args = _pack(sc, v)
     acc = np.empty((len(ACC_KEYS), n_var))
     length = np.empty(n_var, np.int64)
     stopped = np.zeros(n_var, np.bool_)
@@ -673,12 +644,4 @@ def run_compiled(
     for k in ("f10", "f90", "nonfinite"):
         f[k] = f[k] != 0.0
     f["last_out"] = f["last_out"].astype(np.int64)
-    res = finish(tl, f, length)
-    return BatchRun(
-        metrics=res.metrics,
-        missing=res.missing,
-        extras=res.extras,
-        feasible=feasible,
-        length=length,
-        inexact=res.inexact,
-    )
+    return BatchRun.of(finish(tl, f, length), feasible, length)

@@ -220,6 +220,25 @@ def event_log(args: argparse.Namespace, *, source: str) -> EventLog:
     return EventLog(Path(path) if path else None, source=source)
 
 
+def discard_queued(bus: can.BusABC, *, limit: int = 1_000_000) -> int:
+    """Drop every frame the socket holds (never blocks); the frames dropped.  An error
+    the socket kept meanwhile (the interface went down, ENETDOWN) is logged, not raised:
+    a process on standby must not die of it when released."""
+    import can
+
+    n = errors = 0
+    while n < limit and errors < 10:
+        try:
+            if bus.recv(timeout=0.0) is None:
+                break
+        except can.CanError as exc:
+            errors += 1
+            log.warning("discarding queued frames: %s", exc)
+            continue
+        n += 1
+    return n
+
+
 def refuse_other_plant(
     bus: can.BusABC,
     codec: Codec,
@@ -233,12 +252,18 @@ def refuse_other_plant(
     earlier run, a second rig on the same bus, a real plant): two plants would mix their
     temperatures into one loop.  Frames of other kinds read meanwhile are dropped: the
     controller sends nothing before the plant's first temperatures."""
+    import can
+
     ids = {codec.frame_id(n): n for n in PLANT_FRAMES}
     seen: dict[str, int] = {}
     control_start: float | None = None
     deadline = clock() + listen_s
     while (left := deadline - clock()) > 0:
-        msg = bus.recv(timeout=left)
+        try:
+            msg = bus.recv(timeout=left)
+        except can.CanError as exc:  # an error the socket kept (the interface was down)
+            log.warning("listening for another plant: %s", exc)
+            continue
         if msg is None:
             break
         name = ids.get(msg.arbitration_id)

@@ -93,7 +93,18 @@ def run(args: argparse.Namespace) -> int:
     codec = load_codec(rig, args.config)
     frame = _frame(args.frame)
     try:
-        frames = babble_frames(codec, frame, args.data, seed=args.seed)
+        # A set-point injection: each frame overrides, with references the rig accepts
+        # (below the plant's interlock), so that the attack is the references, not junk.
+        inject = args.data == "valid" and frame in ("SetPoints", codec.frame_id("SetPoints"))
+        top = 0.9 * rig.emulator.interlock_dT_K
+        frames = babble_frames(
+            codec,
+            frame,
+            args.data,
+            seed=args.seed,
+            fixed={"Override": 1} if inject else None,
+            bounds={"dT1_ref": (0.0, top), "dT2_ref": (0.0, top)} if inject else None,
+        )
     except (KeyError, ValueError) as exc:
         raise ConfigError(f"--frame {args.frame!r}: {exc}") from None
     if not args.rate_hz >= 0:

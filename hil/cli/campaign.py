@@ -1,13 +1,17 @@
 """``hil campaign``: run the rig through every fault of a set and report.
 
-One ``hil up --bus native`` run per fault (fault at 30 s for 10 s of a 60 s
-paper-set2 run, after a baseline run without a fault), then bad input: 10^5
-fuzzed CAN frames, hypothesis-generated broken config files and malformed
-Zenoh payloads.  ``--controller`` / ``--controller-cmd`` runs it against another
+N ``hil up --bus native`` runs per fault (--replicates, default 3; the fault at
+30 s for 10 s of a 60 s paper-set2 run), after N runs without a fault (the first
+the baseline, the others the run-to-run band each fault's effect is rated
+against), then bad input: 10^5 fuzzed CAN frames, hypothesis-generated broken
+config files and malformed Zenoh payloads.  A fault counts as detected only
+through the mechanism expected for it; a run that crashed or left no trace is a
+violation.  ``--controller`` / ``--controller-cmd`` runs it against another
 controller (the faults on the built-in controller's own frames are then skipped).
-Writes DIR/campaign.md and DIR/campaign.json (with --junit
-FILE.xml also a JUnit report for CI); exits 5 when a safety property is
-violated.  Without vcan on this kernel the whole campaign runs inside one
+Writes DIR/campaign.md and DIR/campaign.json (with --junit FILE.xml also a JUnit
+report for CI).  Exits 0 on PASS, 5 on FAIL (a safety property violated in any
+run), 6 on INVALID (no violation, but a run did not keep real time: the campaign
+proves nothing).  Without vcan on this kernel the whole campaign runs inside one
 ``hil sandbox`` guest (at --speed 2).
 """
 
@@ -43,6 +47,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="only the faults of these kinds (of the set)",
     )
     p.add_argument("--no-bad-input", action="store_true", help="skip the fuzzing part")
+    p.add_argument(
+        "--replicates",
+        type=int,
+        default=None,
+        metavar="N",
+        help="runs per fault, and runs without a fault (the baseline and N - 1 for the "
+        "run-to-run band); default 3",
+    )
     add_controller_options(p)
     p.add_argument(
         "--junit",
@@ -104,6 +116,9 @@ def run(args: argparse.Namespace) -> int:
         require_extras()
     if args.speed is not None and not 0 < args.speed <= 1000:
         raise ConfigError(f"--speed: {args.speed} outside (0, 1000]")
+    replicates = plan.REPLICATES if args.replicates is None else args.replicates
+    if not 1 <= replicates <= 20:
+        raise ConfigError(f"--replicates: {replicates} outside 1..20")
     ctl = controller_args(args, what="a campaign")
     rc = run_in_sandbox_if_needed(args, "campaign")
     if rc is not None:
@@ -122,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
         config_examples=args.config_examples or plan.CONFIG_EXAMPLES,
         where=where,
         controller_args=ctl,
+        replicates=replicates,
         dispatch=CampaignDispatch(args.scheduler) if args.scheduler else None,
     )
     (out / "campaign.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
@@ -139,9 +155,26 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"campaign report: {out / 'campaign.md'}, {out / 'campaign.json'}{junit}", file=sys.stderr
     )
-    if result["violations"]:
-        from hil.errors import EXIT_FAILED
+    return verdict_status(result)
 
-        print(f"error: {len(result['violations'])} safety violation(s)", file=sys.stderr)
+
+def verdict_status(result: dict) -> int:
+    """The exit status of a campaign's verdict (0 PASS, 5 FAIL, 6 INVALID), its reason on
+    stderr."""
+    from hil.errors import EXIT_FAILED, EXIT_INVALID
+
+    if result["verdict"] == "FAIL":
+        print(
+            f"error: campaign FAIL: {len(result['violations'])} safety violation(s), the "
+            f"first: {result['violations'][0]}",
+            file=sys.stderr,
+        )
         return EXIT_FAILED
+    if result["verdict"] == "INVALID":
+        print(
+            f"error: campaign INVALID: {len(result['invalid_runs'])} run(s) did not keep "
+            f"real time, their figures do not count: {', '.join(result['invalid_runs'])}",
+            file=sys.stderr,
+        )
+        return EXIT_INVALID
     return 0

@@ -20,6 +20,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="FILE.npz",
         help="write the true trajectory (every tick) here at exit",
     )
+    p.add_argument(
+        "--listen-first",
+        action="store_true",
+        help="with --standby: still refuse a bus where another plant broadcasts once "
+        "released (a second rig started ahead, not a replacement)",
+    )
     p.set_defaults(func=run)
 
 
@@ -37,12 +43,11 @@ def run(args: argparse.Namespace) -> int:
             return stop.exit_code
         bus, codec, tel = opened
         if args.standby:  # frames queued on standby are old: not commands to apply now
-            n = 0
-            while bus.recv(timeout=0.0) is not None:
-                n += 1
+            n = _daemon.discard_queued(bus)
             if n:
                 log.info("discarded %d frames received on standby", n)
-        else:  # a replacement on standby takes over its own rig's plant: no listen
+        # A replacement on standby takes over its own rig's plant: no listen.
+        if not args.standby or args.listen_first:
             _daemon.refuse_other_plant(bus, codec, channel=args.channel)
         return main_emulator(
             scenario=setup.scenario,

@@ -167,6 +167,7 @@ class LiveViewer:
 
 def run(args: argparse.Namespace) -> int:
     lower_priority(args.nice, "recorder")  # first: threads started later inherit it
+    parent = os.getppid()  # hil up, whose death (the parent-death signal) aborts the run
     from hil.recording.allocator import purge_freed_pages
 
     purge_freed_pages()  # before rerun is loaded: its allocator reads it once
@@ -177,17 +178,33 @@ def run(args: argparse.Namespace) -> int:
     from hil.telemetry.session import open_session
 
     stop, hurry = threading.Event(), threading.Event()
+    signalled: list[int] = []
+
+    def later(event: threading.Event) -> None:
+        # Set from a thread of its own: this handler runs in the main thread, which may
+        # be inside stop.wait() holding the Event's lock (set() here would deadlock).
+        threading.Thread(target=event.set, name="on-signal", daemon=True).start()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
-        if stop.is_set():  # the second one: no more waiting for late samples
+        if stop.is_set() or signalled:  # the second one: no more waiting for late samples
             log.info("recorder: %s again, finishing now", signal.Signals(signum).name)
-            hurry.set()
+            later(hurry)
             return
+        signalled.append(signum)
+        if os.getppid() != parent:  # hil up died: nobody waits for late samples
+            log.info(
+                "recorder: %s, its supervisor gone: finishing now", signal.Signals(signum).name
+            )
+            later(hurry)
         log.info("recorder: %s, finishing the recording", signal.Signals(signum).name)
-        stop.set()
+        later(stop)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
+    # SIGUSR2: write what is held now, not at the next flush (hil up's disk_full fault
+    # meets the full disk within its window).
+    write_now = threading.Event()
+    signal.signal(signal.SIGUSR2, lambda _s, _f: later(write_now))
 
     rig = args.rig or DEFAULT_RIG
     ready_file: Path | None = args.ready_file
@@ -229,6 +246,7 @@ def run(args: argparse.Namespace) -> int:
             flush_s=flush_s,
             hurry=hurry,
             events=events,
+            write_now=write_now,
         )
     finally:
         events.close()
@@ -237,6 +255,15 @@ def run(args: argparse.Namespace) -> int:
             viewer.close()
         if ready_file is not None:
             ready_file.unlink(missing_ok=True)
+    from hil.runtime.pdeath import pdeath_signal
+
+    if pdeath_signal() and os.getppid() != parent:
+        log.error(
+            "recorder: its supervisor (pid %d) died: the run did not end, the recording stays %s",
+            parent,
+            partial_path(args.out),
+        )
+        return EXIT_FAILED
     committed, why = commit_recording(args.out, footer=args.footer)
     if not committed:
         log.error("recorder: %s", why)

@@ -161,6 +161,14 @@ class _Fanout:
 
     __call__ = on_message_received  # what the Notifier calls
 
+    def on_error(self, exc: Exception) -> None:
+        """A failed receive (the interface down, ENETDOWN): logged, and the Notifier's
+        thread goes on (without this it ends, and the tap logs nothing more)."""
+        self.errors = getattr(self, "errors", 0) + 1
+        if self.errors in (1, 100) or self.errors % 10000 == 0:
+            log.warning("tap: receive failed (%d so far): %s", self.errors, exc)
+        time.sleep(0.01)  # an interface that stays down: no busy loop
+
     def stop(self) -> None:
         pass
 

@@ -17,8 +17,11 @@ stream, with the kind and the parameters):
 - the **controller**: the bus faults with ``target = "controller"`` (HeatCmd and
   its status frames: controller -> plant);
 - ``hil up``: ``kill_controller`` / ``kill_emulator`` / ``kill_recorder`` /
-  ``kill_tap`` (SIGKILL at the start, restarted at the end) and ``babble`` (a
-  ``hil babble`` process flooding one ID).
+  ``kill_tap`` (SIGKILL at the start, restarted at the end), ``babble`` (a
+  ``hil babble`` process flooding one ID), and the faults of the machine the rig runs
+  on: ``clock_step`` (the wall clock stepped), ``iface_down`` (the CAN interface down),
+  ``disk_full`` (the recording's filesystem filled), ``kill_up`` (``hil up`` SIGKILLs
+  itself) and ``second_rig`` (a second emulator started on the same bus).
 
 :mod:`hil.faults.schedule` says which are active when; :mod:`hil.faults.transforms`
 applies them to values and frames.
@@ -278,6 +281,50 @@ class KillTap(_Fault):
     kind: Literal["kill_tap"]
 
 
+class ClockStep(_Fault):
+    """``hil up`` steps the wall clock (CLOCK_REALTIME) by ``step_s`` at the start and back
+    at the end; it moves the clock of the whole machine, so outside the sandbox's guest
+    only with ``host = true``."""
+
+    kind: Literal["clock_step"]
+    step_s: Annotated[float, Field(ge=-3600, le=3600, allow_inf_nan=False)] = -0.5
+    host: bool = False
+
+    @field_validator("step_s")
+    @classmethod
+    def _non_zero(cls, v: float) -> float:
+        if v == 0:
+            raise ValueError("a step of 0 s changes nothing: give a non-zero step_s")
+        return v
+
+
+class IfaceDown(_Fault):
+    """``hil up`` sets the CAN interface down at the start and up again at the end."""
+
+    kind: Literal["iface_down"]
+
+
+class DiskFull(_Fault):
+    """``hil up --record`` fills the recording's filesystem (a filler file beside it)
+    until it is full, and deletes the filler at the end; refused on a filesystem with
+    more than ``max_free_MB`` free (never a real disk)."""
+
+    kind: Literal["disk_full"]
+    max_free_MB: Annotated[float, Field(gt=0, le=65536, allow_inf_nan=False)] = 256.0
+
+
+class KillUp(_Fault):
+    """``hil up`` SIGKILLs itself at the start: its children must die with it."""
+
+    kind: Literal["kill_up"]
+
+
+class SecondRig(_Fault):
+    """``hil up`` starts a second emulator on the same bus, which must refuse to run."""
+
+    kind: Literal["second_rig"]
+
+
 FaultSpec = Annotated[
     FrameLoss
     | Delay
@@ -299,7 +346,12 @@ FaultSpec = Annotated[
     | KillController
     | KillEmulator
     | KillRecorder
-    | KillTap,
+    | KillTap
+    | ClockStep
+    | IfaceDown
+    | DiskFull
+    | KillUp
+    | SecondRig,
     Field(discriminator="kind"),
 ]
 
@@ -314,8 +366,18 @@ SENSOR_KINDS = (
 ACTUATOR_KINDS = ("actuator_saturation", "actuator_failed", "actuator_gain")
 PLANT_KINDS = ("plant_c_step", "plant_door")
 PROCESS_KINDS = ("kill_controller", "kill_emulator", "kill_recorder", "kill_tap")
-SUPERVISOR_KINDS = (*PROCESS_KINDS, "babble")
-KINDS = (*BUS_KINDS, "babble", *SENSOR_KINDS, *ACTUATOR_KINDS, *PLANT_KINDS, *PROCESS_KINDS)
+#: The machine's faults, injected by ``hil up`` (:mod:`hil.rig.machine_faults`).
+MACHINE_KINDS = ("clock_step", "iface_down", "disk_full", "kill_up", "second_rig")
+SUPERVISOR_KINDS = (*PROCESS_KINDS, "babble", *MACHINE_KINDS)
+KINDS = (
+    *BUS_KINDS,
+    "babble",
+    *SENSOR_KINDS,
+    *ACTUATOR_KINDS,
+    *PLANT_KINDS,
+    *PROCESS_KINDS,
+    *MACHINE_KINDS,
+)
 
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(FaultSpec)
 

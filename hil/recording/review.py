@@ -287,6 +287,7 @@ def format_table(result: dict[str, object]) -> str:
     if isinstance(v, dict):
         why = "; ".join(str(r) for r in v.get("reasons") or [])
         rows.append(("validity", f"{v.get('verdict')}" + (f": {why}" if why else "")))
+        rows += [("not counted", str(note)) for note in v.get("not_counted") or []]
     if "references" in result:
         rows.append(("references", f"{result['references']} (no controller telemetry)"))
     rows += timing_rows(result)

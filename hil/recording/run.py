@@ -70,6 +70,7 @@ def run_recorder(
     hurry: threading.Event | None = None,
     drain_s: float = DRAIN_S,
     events: EventLog | None = None,
+    write_now: threading.Event | None = None,
 ) -> RecorderStats:
     """Record ``kiln-hil/<rig>/**`` into ``rec`` until ``stop`` is set; returns the counters
     (emitted as the ``recorder`` event on ``events`` too).
@@ -79,10 +80,10 @@ def run_recorder(
 
     Each entity's samples are written (to the stream and through to disk) once the
     oldest has waited ``flush_s`` s or there are ``CHUNK_ROWS`` of them
-    (:data:`hil.recording.recorder.CHUNK_ROWS`), and all at
-    once when a publisher's liveliness token vanishes.  Longer waits give fewer,
-    larger chunks: smaller files and less memory (see docs/telemetry.md); a recorder
-    that is killed loses up to ``flush_s`` s.
+    (:data:`hil.recording.recorder.CHUNK_ROWS`), and all at once when a publisher's
+    liveliness token vanishes or ``write_now`` is set.  Longer waits give fewer, larger
+    chunks: smaller files and less memory (see docs/telemetry.md); a recorder that is
+    killed loses up to ``flush_s`` s.
     """
     recorder = Recorder(rec, rig=rig, events=events)
 
@@ -108,8 +109,10 @@ def run_recorder(
             stop.wait(0.02)
             recorder.pump()
             sent = 0
-            if recorder.vanished.is_set():
+            if recorder.vanished.is_set() or (write_now is not None and write_now.is_set()):
                 recorder.vanished.clear()
+                if write_now is not None:
+                    write_now.clear()
                 sent = recorder.flush()
             elif time.monotonic() >= next_check:
                 sent = recorder.flush(max_age=flush_s)

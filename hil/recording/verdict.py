@@ -89,5 +89,13 @@ def recording_validity(
         fault_windows=windows,
         control_end=float(t[-1]) if t.size else None,
         bounds=bounds,
+        stale_from=CONTROLLER_STATE,
+        stale_counted=state is not None,
+        not_counted=()
+        if state is not None
+        else (
+            f"stale-data episodes: not counted, the recording has no {CONTROLLER_STATE} "
+            "(a controller that is not the built-in one; hil up's report has them)",
+        ),
     )
     return verdict.as_dict()

@@ -49,6 +49,8 @@ def unsuitable(args: UpOptions, rig: Rig) -> str | None:
         return "nothing to record"
     if any(f.kind == "kill_recorder" for f in args.faults):
         return "a kill_recorder fault (hil up kills and restarts it in the guest)"
+    if any(f.kind in ("disk_full", "kill_up") for f in args.faults):
+        return "a disk_full or kill_up fault (it acts on the recorder's filesystem or fate)"
     try:  # the Zenoh config must have a role table to move (not a router's)
         relocated_config(zenoh_config_path(rig), hosts={}, default_host="10.213.0.2")
     except ConfigError as exc:

@@ -1,22 +1,31 @@
-"""``hil up``'s own faults: kill and restart a daemon, start and stop a babbling node.
+"""``hil up``'s own faults: kill and restart a daemon, start and stop a babbling node,
+and the machine's faults (:mod:`hil.rig.machine_faults`): the wall clock stepped, the
+CAN interface down, the recording's filesystem full, ``hil up`` killed, a second rig.
 
 The daemons inject bus, sensor, actuator and plant faults themselves; what needs a
-process of its own is done here, timed by the plant's clock read off the bus.
+process of its own, or the machine, is done here, timed by the plant's clock read off
+the bus (on the monotonic clock: a step of the wall clock does not move it).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
+import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from hil.errors import EXIT_ERROR, HilError
 from hil.faults.schedule import FaultSchedule, event_fields
-from hil.faults.spec import PROCESS_KINDS
+from hil.faults.spec import MACHINE_KINDS, PROCESS_KINDS
+from hil.rig import machine_faults
 from hil.rig.supervisor import Child, ChildFailed, Supervisor
+from hil.runtime.events import EventLog
+from hil.runtime.pdeath import preexec
 from hil.runtime.standby import standby_file
 
 if TYPE_CHECKING:
@@ -100,6 +109,14 @@ class Injector:
         self.standby: dict[str, list[Child]] = {}
         self.babblers: dict[int, Child] = {}
         self.errors: list[str] = []
+        # What hil up itself injected, as it happens: the one record a kill_up leaves.
+        self.events = EventLog(run_dir / "up.events.jsonl", source="up")
+        self._stepped: dict[int, float] = {}  # clock steps in force: fault id -> step_s
+        self._downed: set[int] = set()  # iface_down faults in force
+        self._fillers: dict[int, machine_faults.Filler] = {}
+        self.disk_full: list[dict[str, object]] = []
+        self._rigs: dict[int, _SecondRig] = {}
+        self.second_rig: list[dict[str, object]] = []
 
     def _publish(self, stream: str, t: float, **fields: object) -> None:
         if self.tel is not None:
@@ -107,6 +124,8 @@ class Injector:
 
     def tick(self) -> None:
         self.clock.poll()
+        for rig in self._rigs.values():
+            rig.poll()
         tf = self.clock.fault_time()
         started, ended = self.schedule.transitions(tf)
         if not (started or ended):
@@ -124,15 +143,22 @@ class Injector:
             fields = event_fields(f, phase)
             log.warning("fault time %.3f s: hil up %s %s", tf or 0.0, fields["event"], f.label())
             self._publish("events", t_sim, **fields)
-            self.injected.append(
-                {
-                    "t": t_sim,
-                    "t_fault": tf,
-                    "phase": phase,
-                    "kind": f.kind,
-                    "label": f.label(),
-                    "wall": time.time(),
-                }
+            entry: dict[str, object] = {
+                "t": t_sim,
+                "t_fault": tf,
+                "phase": phase,
+                "kind": f.kind,
+                "label": f.label(),
+                "wall": time.time(),
+            }
+            self.injected.append(entry)
+            self.events.emit(
+                "injected",
+                t=t_sim if t_sim == t_sim else None,
+                phase=phase,
+                kind=f.kind,
+                label=f.label(),
+                t_fault=tf,
             )
 
     def _babbler(self, f: Any, n: int) -> Child:
@@ -171,6 +197,13 @@ class Injector:
             child = self._babbler(f, n)
             standby_file(child.ready_file).unlink(missing_ok=True)
             self.babblers[id(f)] = self.sup.spawn(child)
+        for n, f in enumerate((f for f in self.schedule.faults if f.kind == "second_rig"), 1):
+            # Ahead, on standby: started at the fault, a fork of this large process and a
+            # Python start-up would take seconds of the guest's one CPU.
+            name = f"second_rig-{n}"
+            ready = self.run_dir / f"{name}.ready"
+            argv = machine_faults.second_rig_argv(list(self.children["emulator"].argv), ready)
+            self._rigs[id(f)] = _SecondRig(name, argv, self.run_dir, ready)
         for f in self.schedule.faults:
             if f.kind in PROCESS_KINDS:
                 # Warm, its bus open, its telemetry not yet (the Zenoh port of its role is
@@ -222,6 +255,8 @@ class Injector:
             babbler = self.babblers.get(id(f))
             if babbler is not None:
                 self._release(babbler)
+        elif f.kind in MACHINE_KINDS:
+            self._machine(f, start=True)
 
     def _end(self, f: Any) -> None:
         if f.kind in PROCESS_KINDS:
@@ -253,6 +288,102 @@ class Injector:
             if babbler is not None:
                 self.sup.stop_one(babbler)
                 self._forget(babbler)
+        elif f.kind in MACHINE_KINDS:
+            self._machine(f, start=False)
+
+    # ------------------------------------------------------------------ the machine's
+    def _machine(self, f: Any, *, start: bool) -> None:
+        """A machine fault's start or end; a failure is the run's error, not a crash."""
+        try:
+            getattr(self, f"_{f.kind}")(f, start)
+        except (OSError, HilError) as exc:
+            what = f"{f.label()} ({'start' if start else 'end'}): {exc}"
+            log.error("hil up could not inject %s", what)
+            self.errors.append(what)
+
+    def _clock_step(self, f: Any, start: bool) -> None:
+        if start:
+            machine_faults.step_clock(f.step_s)
+            self._stepped[id(f)] = f.step_s
+            log.warning("wall clock stepped by %+g s", f.step_s)
+        elif (step := self._stepped.pop(id(f), None)) is not None:
+            machine_faults.step_clock(-step)
+            log.warning("wall clock stepped back by %+g s", -step)
+
+    def _iface_down(self, f: Any, start: bool) -> None:
+        if start:
+            machine_faults.set_link(self.channel, up=False)
+            self._downed.add(id(f))
+        elif id(f) in self._downed:
+            self._downed.discard(id(f))
+            machine_faults.set_link(self.channel, up=True)
+
+    def _disk_full(self, f: Any, start: bool) -> None:
+        if start:
+            if self.args.record is None:
+                raise HilError("disk_full without --record: nothing to fill")
+            filler = machine_faults.Filler(self.args.record.resolve(), f.max_free_MB)
+            self._fillers[id(f)] = filler
+            try:
+                filler.fill()
+            finally:
+                self.disk_full.append(
+                    {
+                        "label": f.label(),
+                        "filler": str(filler.path),
+                        "filled_MB": filler.written / machine_faults.MB,
+                    }
+                )
+            log.warning(
+                "%s: filled with %.1f MB: full",
+                filler.path.parent,
+                filler.written / machine_faults.MB,
+            )
+            # The recorder holds up to its flush period in memory: it writes now, so
+            # that the full disk is met within the fault's window.
+            rec = self.children.get("recorder")
+            if rec is not None and rec.proc is not None and rec.returncode is None:
+                rec.proc.send_signal(signal.SIGUSR2)
+        elif id(f) in self._fillers:
+            self._fillers.pop(id(f)).remove()
+
+    def _kill_up(self, f: Any, start: bool) -> None:
+        if start:
+            self.events.close()  # flushed already: every entry is on disk
+            log.warning("hil up SIGKILLs itself: no report follows")
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    def _second_rig(self, f: Any, start: bool) -> None:
+        rig = self._rigs.get(id(f))
+        if rig is None:
+            return
+        if start:
+            rig.release()
+        elif rig.result is None:
+            self.second_rig.append(rig.finish())
+
+    def _in_force(self, f: Any) -> bool:
+        """Whether machine fault ``f`` has started and not yet ended."""
+        rig = self._rigs.get(id(f))
+        return (
+            id(f) in self._stepped
+            or id(f) in self._downed
+            or id(f) in self._fillers
+            or (rig is not None and rig.t0 is not None and rig.result is None)
+        )
+
+    def _restore(self) -> None:
+        """End the machine faults still in force (the run ended inside one): their
+        ``end`` entries, then undone (the clock set back, the interface up, the filler
+        deleted, the second rig judged and stopped)."""
+        in_force = [f for f in self.schedule.faults if self._in_force(f)]
+        if in_force:
+            self._emit(in_force, "end", self.clock.fault_time(), self.clock.sim_time())
+        for f in in_force:
+            self._machine(f, start=False)
+        for rig in self._rigs.values():
+            if rig.result is None:  # never released: the run ended before its fault
+                self.second_rig.append(rig.finish())
 
     def _forget(self, child: Child) -> None:
         if child in self.sup.children:
@@ -266,6 +397,8 @@ class Injector:
         return False
 
     def close(self) -> None:
+        self._restore()
+        self.events.close()
         for child in [*self.babblers.values(), *(c for cs in self.standby.values() for c in cs)]:
             if child.returncode is None:
                 self.sup.stop_one(child)
@@ -287,6 +420,10 @@ class Injector:
                 bab[child.name] = json.loads(child.summary_file.read_text())
         if bab:
             out["babble"] = bab
+        if self.second_rig:
+            out["second_rig"] = self.second_rig
+        if self.disk_full:
+            out["disk_full"] = self.disk_full
         return out
 
 
@@ -301,3 +438,76 @@ class _Replacement(Child):
     @property
     def log_file(self) -> Path:
         return self.run_dir / f"{self.name}.{self.n + 1}.log"
+
+
+class _SecondRig:
+    """A second ``hil emulator`` on the rig's channel (``second_rig``), expected to refuse
+    (another plant broadcasts).  Started on standby when the rig starts, released at the
+    fault's start.  Not a child of the supervisor, so its end is not the run's; it dies
+    with ``hil up`` (the parent-death signal)."""
+
+    def __init__(self, name: str, argv: list[str], run_dir: Path, ready_file: Path) -> None:
+        self.name = name
+        self.log_file = run_dir / f"{name}.log"
+        self.standby = standby_file(ready_file)
+        self.standby.unlink(missing_ok=True)
+        with self.log_file.open("wb") as fh:
+            self.proc = subprocess.Popen(
+                argv,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+                preexec_fn=preexec(signal.SIGTERM),
+            )
+        self.t0: float | None = None  # monotonic, its release
+        self.rc: int | None = None
+        self.wall_s: float | None = None
+        self.result: dict[str, object] | None = None
+        self._pending = False
+        log.info("second rig on standby (pid %d): %s", self.proc.pid, " ".join(argv))
+
+    def release(self) -> None:
+        """SIGUSR1 once it is on standby (now, or at a later :meth:`poll`)."""
+        self._pending = True
+        self.poll()
+
+    def poll(self) -> None:
+        if self._pending and self.rc is None and self.standby.exists():
+            self._pending = False
+            self.t0 = time.monotonic()
+            self.proc.send_signal(signal.SIGUSR1)
+            log.warning("second rig released (pid %d)", self.proc.pid)
+        if self.rc is None and (rc := self.proc.poll()) is not None:
+            self.rc = rc
+            if self.t0 is not None:
+                self.wall_s = time.monotonic() - self.t0
+            log.info("second rig exited with status %d after %s s", rc, self.wall_s)
+
+    def finish(self) -> dict[str, object]:
+        """Its outcome; still running at the fault's end: not refused, stopped now."""
+        self.poll()
+        message = machine_faults.error_line(self.log_file)
+        # Refused as the emulator refuses a bus another plant is on (a BusError), not
+        # some other failure of its start.
+        refused = self.rc == EXIT_ERROR and "another plant is broadcasting" in message
+        if self.rc is None:
+            if self.t0 is not None:
+                log.error("the second rig is still running at the fault's end: not refused")
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.result = {
+            "refused": refused,
+            "rc": self.rc,
+            "message": message,
+            "wall_s": self.wall_s,
+            "released": self.t0 is not None,
+            # Off standby at all: on a CPU the SCHED_FIFO daemons saturate it may not be.
+            "woke": "SIGUSR1: starting" in self.log_file.read_text(errors="replace"),
+            "log": str(self.log_file),
+        }
+        return self.result

@@ -1,10 +1,11 @@
 """A ``hil up`` run's report: its validity, the review of its recording, its text form.
 
 :func:`judge_run` adds the run's verdict (:mod:`hil.runtime.validity`: VALID, or
-INVALID with the reasons) from the daemons' summaries and events, the faults injected
-and the recorder's exit status and tallies; :func:`exit_status` turns it into the exit
-status.  :func:`write_report` writes ``report.json`` so that it survives a crash: a
-temporary file, synced, renamed, and the directory synced.
+INVALID with the reasons) from the daemons' summaries and events (the tap's log for a
+controller that writes none), the faults injected and the recorder's exit status and
+tallies; :func:`exit_status` turns it into the exit status.  :func:`write_report`
+writes ``report.json`` so that it survives a crash: a temporary file, synced, renamed,
+and the directory synced.
 """
 
 from __future__ import annotations
@@ -14,9 +15,12 @@ import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.errors import EXIT_FAILED, EXIT_INVALID, EXIT_OK
+
+if TYPE_CHECKING:
+    from hil.recording.buslog import WireLog
 
 
 @dataclass
@@ -70,6 +74,85 @@ def recorder_problems(code: int | None, events: Iterable[Mapping[str, Any]] = ()
     return out
 
 
+#: How a controller that is not the built-in one is named in the verdict, by kind.
+CONTROLLER_LABELS = {
+    "embedded": "the C controller (--controller embedded)",
+    "cmd": "the controller of --controller-cmd",
+    "none": "the controller on the bus (--controller none)",
+}
+
+
+def bridge_sessions(wl: WireLog) -> WireLog:
+    """``wl`` with its clock carried across a restart of the plant (a new session's
+    PlantClock starts again from 0): until the new session's first PlantClock, times map
+    onto the old clock at its own rate, as the faults' windows and the built-in
+    controller's events do, instead of being interpolated towards the new clock."""
+    import dataclasses
+
+    import numpy as np
+
+    ts, sim = wl.clock_ts, wl.clock_sim
+    breaks = np.flatnonzero(np.diff(sim) < 0)
+    if breaks.size == 0:
+        return wl
+    add_ts, add_sim = [], []
+    for k in breaks:
+        lo = max(0, int(k) - 10)  # the old session's rate over its last few frames
+        span = ts[k] - ts[lo]
+        rate = (sim[k] - sim[lo]) / span if span > 0 else 0.0
+        at = ts[k + 1] - 1e-6
+        add_ts.append(at)
+        add_sim.append(sim[k] + rate * (at - ts[k]))
+    order = np.argsort(np.concatenate([ts, add_ts]), kind="stable")
+    return dataclasses.replace(
+        wl,
+        clock_ts=np.concatenate([ts, add_ts])[order],
+        clock_sim=np.concatenate([sim, add_sim])[order],
+    )
+
+
+def controller_stale(
+    report: Mapping[str, Any], run_dir: Path, *, dbc: str | Path | None = None
+) -> tuple[list[float | None], dict[str, Any]]:
+    """The sim times the controller went SAFE on stale data, and what else
+    :func:`hil.runtime.validity.judge` needs to say where they come from.
+
+    The built-in controller's are its ``state`` events.  Any other writes none: its
+    episodes are read from the wire, the tap's log
+    (:func:`hil.recording.buslog.read_bus_log`, :func:`bridge_sessions`,
+    :func:`hil.runtime.validity.wire_episodes`), as the campaign's judge reads its
+    decisions.  A run without a tap log cannot count them, and the verdict says so."""
+    from hil.runtime.events import read_events
+
+    kind = str(report.get("controller_kind") or "builtin")
+    if kind == "builtin":
+        stale = [
+            e.get("t")
+            for e in read_events(run_dir / "controller.events.jsonl", event="state")
+            if e.get("to") == "SAFE" and e.get("fault") == "SENSOR_STALE"
+        ]
+        return stale, {"stale_from": "controller events"}
+    from hil.protocol.codec import Codec
+    from hil.recording.buslog import read_bus_log, run_bus_logs
+    from hil.resources import shipped_path
+    from hil.runtime.validity import wire_episodes
+
+    label = CONTROLLER_LABELS.get(kind, f"the controller ({kind})")
+    logs = [p for p in run_bus_logs(run_dir) if p.stat().st_size > 0]
+    if not logs:
+        why = (
+            f"stale-data episodes of {label}: not counted, the run has no tap log "
+            f"({run_dir / 'bus.log'}) to read its states from"
+        )
+        return [], {"stale_counted": False, "not_counted": [why]}
+    codec = Codec() if dbc is None else Codec(shipped_path(dbc))
+    ep = wire_episodes(bridge_sessions(read_bus_log(logs, codec)).transitions())
+    return list(ep.stale_at), {
+        "stale_from": f"the tap's log ({', '.join(p.name for p in logs)})",
+        "unexplained_at": ep.unexplained_at,
+    }
+
+
 def judge_run(
     report: dict[str, Any],
     run_dir: Path,
@@ -78,11 +161,14 @@ def judge_run(
     faults: Iterable[object] = (),
     duration: float | None = None,
     early: Iterable[str] = (),
+    dbc: str | Path | None = None,
 ) -> dict[str, Any]:
     """Add ``validity`` (:func:`hil.runtime.validity.judge`) to ``report`` and return it:
-    the daemons' skipped cycles, the controller's stale episodes and the plant's watchdog
-    trips outside the faults' windows, the recorder's status and tallies, and ``early``:
-    why the run was stopped in its first seconds (:mod:`hil.rig.pace`)."""
+    the daemons' skipped cycles, the controller's stale episodes
+    (:func:`controller_stale`; ``dbc``: the rig file's ``bus.dbc``, to read the tap's
+    log with) and the plant's watchdog trips outside the faults' windows, the
+    recorder's status and tallies, and ``early``: why the run was stopped in its first
+    seconds (:mod:`hil.rig.pace`)."""
     from hil.runtime.events import read_events
     from hil.runtime.validity import Bounds, judge
 
@@ -100,11 +186,7 @@ def judge_run(
         for f in faults:
             start = float(getattr(f, "start_s", 0.0))
             windows.append((t0 + start, t0 + start + float(getattr(f, "duration_s", 0.0))))
-    stale = [
-        e.get("t")
-        for e in read_events(run_dir / "controller.events.jsonl", event="state")
-        if e.get("to") == "SAFE" and e.get("fault") == "SENSOR_STALE"
-    ]
+    stale, counted = controller_stale(report, run_dir, dbc=dbc)
     trips = [
         e.get("t") for e in read_events(run_dir / "emulator.events.jsonl", event="watchdog_trip")
     ]
@@ -123,6 +205,7 @@ def judge_run(
         control_end=control_end,
         bounds=Bounds.of(bounds),
         extra=extra,
+        **counted,
     )
     report["validity"] = {**verdict.as_dict(), "recorder": rec}
     return report["validity"]
@@ -179,6 +262,7 @@ def render_report(report: dict[str, Any], *, as_json: bool) -> str:
         lines.append(
             f"run {v.get('verdict')}" + (f": {why} -- its figures do not count" if why else "")
         )
+        lines += [f"  not counted: {note}" for note in v.get("not_counted") or []]
     m = report.get("metrics")
     if isinstance(m, dict):
         lines.append(

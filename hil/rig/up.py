@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 from hil.faults.spec import SUPERVISOR_KINDS
 from hil.recording.rrd import partial_path
 from hil.reports.progress import SimProgress
+from hil.rig import machine_faults
 from hil.rig.commands import (
     controller_cmd_argv,
     controller_env,
@@ -199,10 +200,13 @@ class RigRun:
         self.interface = interface
         self.kind = opts.controller_kind
         self._t_control: float | None = None  # the plant's control start (sim s)
+        self._plant_origin: float | None = None  # monotonic s of the plant's sim time 0
+        self._plant_origin_text = ""  # the ready file it was read from
         # The bus as the report names it: a run inside the guest is a sandboxed run, even
         # though the guest's own ``hil up`` uses its vcan0 natively.
         self.mode = "sandbox" if in_guest() else mode
         self.t_start = time.time()
+        self._t_start_mono = time.monotonic()  # the run's wall_s: no clock step in it
         self.speed = opts.speed or (SANDBOX_SPEED if in_guest() else NATIVE_SPEED)
         self.stop = StopFlag().install()
         self.run_dir = opts.run_dir or default_run_dir(sc.name)
@@ -215,6 +219,8 @@ class RigRun:
         self.rec = opts.record.resolve() if opts.record and not opts.recorder_outside else None
         self.children: dict[str, Child] = {}
         self.injectors: list[Injector] = []
+        # Before anything starts: no clock of the host's stepped, no real disk filled.
+        machine_faults.check(opts.faults, record=opts.record, guest=in_guest())
         self._embedded: list[str] = []
         if self.kind == "embedded":  # before anything starts: a build error stops it here
             from hil.rig.embedded import embedded_argv
@@ -391,12 +397,23 @@ class RigRun:
         return self._t_control
 
     def _plant_time(self) -> float | None:
-        """The plant's sim time now, from its ready file's origin (wall s of sim 0)."""
+        """The plant's sim time now, from its ready file's origin (wall s of sim 0), taken
+        onto the monotonic clock when read (again when a restarted emulator writes a new
+        one): a step of the wall clock later (a ``clock_step`` fault) does not move it."""
         try:
-            origin = float(self.children["emulator"].ready_file.read_text())
-        except (OSError, ValueError):
+            text = self.children["emulator"].ready_file.read_text()
+        except OSError:
             return None
-        return (time.time() - origin) * self.speed
+        if text != self._plant_origin_text:  # first read, or a restarted emulator's
+            try:
+                origin = float(text)
+            except ValueError:
+                return None
+            self._plant_origin = origin - (time.time() - time.monotonic())
+            self._plant_origin_text = text
+        if self._plant_origin is None:
+            return None
+        return (time.monotonic() - self._plant_origin) * self.speed
 
     def _duration_reached(self, slack: float = 0.0) -> bool:
         """Whether the plant has been under control for the run's duration: how a run
@@ -531,6 +548,7 @@ class RigRun:
             faults=self.opts.faults,
             duration=self.duration,
             early=self.pace.reasons() if self.pace is not None else (),
+            dbc=self.rig.bus.dbc,
         )
         failure = failure or "; ".join(verdict.get("recorder") or []) or None
         # Written before the review, which can take long (or fail): nothing is lost.
@@ -559,7 +577,7 @@ class RigRun:
             "channel": self.channel,
             "run_dir": str(self.run_dir),
             "exit_codes": codes,
-            "wall_s": time.time() - self.t_start,
+            "wall_s": time.monotonic() - self._t_start_mono,
         }
         for name in ("emulator", "controller", "tap"):
             f = self.run_dir / f"{name}.json"

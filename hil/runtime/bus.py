@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -105,41 +106,81 @@ def _explain(exc: Exception, config: BusConfig) -> BusError:
 # --------------------------------------------------------------------------- listener
 
 
+#: s: how far a receive timestamp, converted to the monotonic clock, may lie outside the
+#: window it must be in (the offset's own error: two clock reads, 20 us each under UML).
+ARRIVAL_SLACK_S = 1e-3
+
+
 @dataclass(frozen=True, slots=True)
 class Received:
-    """A decoded frame and when it arrived (``time.monotonic()`` by default)."""
+    """A decoded frame and when it arrived (``time.monotonic()`` by default).
+
+    ``not_before``: when the drain before the one that read it began (monotonic): a frame
+    in the kernel's queue then would have been read by that drain, so it arrived later
+    (``-inf`` when unknown).  With :attr:`rx_time` it bounds the arrival a receive
+    timestamp may claim, which a step of the wall clock would otherwise move."""
 
     frame: Decoded
     rx_time: float
+    not_before: float = -math.inf
+
+    def _converted(self, epoch_offset: float) -> float | None:
+        ts = self.frame.timestamp
+        return ts - epoch_offset if ts and ts > 0 else None
+
+    def plausible(self, epoch_offset: float) -> bool:
+        """Whether the receive timestamp, converted with ``epoch_offset``, falls between
+        :attr:`not_before` and :attr:`rx_time`: if not, the wall clock was stepped since
+        the offset was read (or the frame has no timestamp: nothing to convert)."""
+        mono = self._converted(epoch_offset)
+        return mono is None or (
+            self.not_before - ARRIVAL_SLACK_S <= mono <= self.rx_time + ARRIVAL_SLACK_S
+        )
 
     def arrived(self, epoch_offset: float) -> float:
         """When the frame arrived, on the monotonic clock: its receive timestamp (the
         kernel's on socketcan, on the wall clock) less ``epoch_offset`` (``time.time() -
         time.monotonic()``), not when a drain got to it, which a stalled process makes
-        late; :attr:`rx_time` when it has no timestamp or one after it was processed."""
-        ts = self.frame.timestamp
-        if ts and ts > 0:
-            mono = ts - epoch_offset
-            if mono <= self.rx_time + 1e-4:
-                return mono
-        return self.rx_time
+        late.  Never later than :attr:`rx_time` (when it was read) nor earlier than
+        :attr:`not_before`; :attr:`rx_time` when it has no timestamp."""
+        mono = self._converted(epoch_offset)
+        if mono is None or mono > self.rx_time + 1e-4:
+            return self.rx_time
+        return max(mono, self.not_before)
 
 
 class EpochOffset:
     """``time.time() - time.monotonic()``, for :meth:`Received.arrived`: read again at most
     once a second (two syscalls, 20 us each under UML: not every cycle), so that a step of
-    the wall clock is followed."""
+    the wall clock is followed, and at once (:meth:`arrival`) for a frame whose converted
+    timestamp is implausible, which is how a step shows."""
 
-    def __init__(self) -> None:
-        self.value = time.time() - time.monotonic()
-        self._checked = time.monotonic()
+    def __init__(
+        self,
+        wall: Callable[[], float] = time.time,
+        monotonic: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._wall, self._mono = wall, monotonic
+        self.value = wall() - monotonic()
+        self._checked = monotonic()
+        self.rereads = 0  # reads forced by an implausible timestamp
 
-    def refresh(self, now: float) -> float:
-        """The offset, read again if ``now`` (monotonic) is a second past the last read."""
-        if now - self._checked > 1.0:
-            self.value = time.time() - time.monotonic()
+    def refresh(self, now: float, *, force: bool = False) -> float:
+        """The offset, read again if ``now`` (monotonic) is a second past the last read,
+        or with ``force`` (once per ``now``)."""
+        if now - self._checked > 1.0 or (force and now != self._checked):
+            self.value = self._wall() - self._mono()
             self._checked = now
+            self.rereads += force
         return self.value
+
+    def arrival(self, rec: Received, now: float) -> float:
+        """``rec``'s arrival (:meth:`Received.arrived`), the offset read again first when
+        the one held makes it implausible (the unusual path: after a clock step)."""
+        off = self.refresh(now)
+        if not rec.plausible(off):
+            off = self.refresh(now, force=True)
+        return rec.arrived(off)
 
 
 class LatestFrames(can.Listener):
@@ -166,6 +207,20 @@ class LatestFrames(can.Listener):
         self._accepted = 0
         self._last_reject: str | None = None
         self._warned: set[str] = set()
+        self._floor = -math.inf  # not_before of the frames of the drain under way
+        self._began = -math.inf  # when the last complete drain began
+
+    def begin_drain(self) -> None:
+        """A drain begins (:func:`drain`): its frames arrived after the previous one began."""
+        now = self._clock()
+        with self._lock:
+            self._floor, self._began = self._began, now
+
+    def end_drain(self, *, complete: bool) -> None:
+        """A drain ended; one cut short left frames queued: the next one's are unbounded."""
+        if not complete:
+            with self._lock:
+                self._began = -math.inf
 
     def on_message_received(self, msg: can.Message) -> None:
         now = self._clock()
@@ -179,7 +234,7 @@ class LatestFrames(can.Listener):
                 except FrameError as e:
                     self._reject(type(e).__name__, str(e))
                     return
-                self._latest[frame.frame_id] = Received(frame, now)
+                self._latest[frame.frame_id] = Received(frame, now, self._floor)
                 self._names[frame.name] = frame.frame_id
                 self._accepted += 1
         except Exception as e:  # never into the notifier thread
@@ -253,9 +308,15 @@ def drain(bus: can.BusABC, listener: can.Listener, *, limit: int = 10_000) -> in
     per frame (expensive on a loaded or emulated CPU), and the frames' own receive
     timestamps (the kernel's on socketcan) still say when each arrived.  At most
     ``limit`` frames per call, so a babbling node cannot stall a cycle forever;
-    the rest wait in the socket for the next cycle.
+    the rest wait in the socket for the next cycle.  A :class:`LatestFrames` is told
+    when each drain begins and whether it emptied the queue, which bounds the arrival a
+    frame's timestamp may claim (:attr:`Received.not_before`).
     """
+    bounded = listener if isinstance(listener, LatestFrames) else None
+    if bounded is not None:
+        bounded.begin_drain()
     n = 0
+    complete = False
     while n < limit:
         try:
             msg = bus.recv(timeout=0.0)
@@ -263,9 +324,12 @@ def drain(bus: can.BusABC, listener: can.Listener, *, limit: int = 10_000) -> in
             listener.on_error(exc)
             break
         if msg is None:
+            complete = True
             break
         listener.on_message_received(msg)
         n += 1
+    if bounded is not None:
+        bounded.end_drain(complete=complete)
     return n
 
 

@@ -113,8 +113,9 @@ class BusClock:
         *,
         plant_origin: Callable[[], float | None] = lambda: None,
     ) -> None:
-        from hil.runtime.bus import LatestFrames
+        from hil.runtime.bus import EpochOffset, LatestFrames
 
+        self.offset = EpochOffset()
         self.bus = bus
         self.speed = speed
         self.plant_origin = plant_origin
@@ -145,17 +146,17 @@ class BusClock:
             self._session_over = True  # the emulator restarted
             return
         self._last_sim = sim
-        epoch_offset = time.time() - time.monotonic()
+        now = time.monotonic()
         if self._origin is None:
             log.info("fault clock: plant under control since t=%.3f s", cs)
             self._sim_offset = cs
         if not self.exact and (po := self.plant_origin()) is not None:
             self.exact = True
-            self._origin = po - epoch_offset + cs / self.speed
+            self._origin = po - self.offset.refresh(now, force=True) + cs / self.speed
             log.info("fault clock: on the emulator's own clock")
         if self.exact:
             return
-        origin = clk.arrived(epoch_offset) - (sim - cs) / self.speed
+        origin = self.offset.arrival(clk, now) - (sim - cs) / self.speed
         if self._origin is None or origin < self._origin:
             self._origin = origin
 
@@ -169,8 +170,18 @@ class BusClock:
         return float("nan") if tf is None or self._sim_offset is None else tf + self._sim_offset
 
 
-def babble_frames(codec: Any, frame: str | int, data: str, seed: int = 0):
-    """An endless iterator of babble frames for ``frame`` (name or ID)."""
+def babble_frames(
+    codec: Any,
+    frame: str | int,
+    data: str,
+    seed: int = 0,
+    *,
+    fixed: dict[str, float] | None = None,
+    bounds: dict[str, tuple[float, float]] | None = None,
+):
+    """An endless iterator of babble frames for ``frame`` (name or ID).  With ``data``
+    valid: E2E filled in, each signal uniform in its DBC range, or in ``bounds`` (within
+    it), or held at its ``fixed`` value."""
     rng = random.Random(seed)
     fid = codec.frame_id(frame) if isinstance(frame, str) else int(frame)
     name = next((f.name for f in codec.frames if f.frame_id == fid), None)
@@ -180,8 +191,11 @@ def babble_frames(codec: Any, frame: str | int, data: str, seed: int = 0):
     sig_ranges = []
     if enc is not None:
         info = codec.frame(name)
+        bounds = bounds or {}
         sig_ranges = [
-            (s.name, s.minimum, s.maximum) for s in info.signals if s.name in enc.signal_names
+            (s.name, *bounds.get(s.name, (s.minimum, s.maximum)))
+            for s in info.signals
+            if s.name in enc.signal_names and s.name not in (fixed or {})
         ]
     while True:
         if enc is None:
@@ -191,7 +205,9 @@ def babble_frames(codec: Any, frame: str | int, data: str, seed: int = 0):
                 data=rng.getrandbits(64).to_bytes(8, "little"),
             )
         else:
-            yield enc.encode(**{n: _in_range(rng, lo, hi) for n, lo, hi in sig_ranges})
+            yield enc.encode(
+                **(fixed or {}), **{n: _in_range(rng, lo, hi) for n, lo, hi in sig_ranges}
+            )
 
 
 def _in_range(rng: random.Random, lo: float | None, hi: float | None) -> float:

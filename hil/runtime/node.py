@@ -28,7 +28,7 @@ from hil.faults.schedule import FaultSchedule
 from hil.faults.transforms import BusFaults
 from hil.protocol.codec import Codec, FrameDecoder, SignalValue
 from hil.protocol.e2e_sm import E2EReceiver
-from hil.runtime.bus import LatestFrames, Received, drain
+from hil.runtime.bus import EpochOffset, LatestFrames, Received, drain
 from hil.runtime.events import EventLog
 from hil.runtime.inject import FaultEvents, FaultyBus
 from hil.runtime.process import write_atomic
@@ -67,16 +67,12 @@ class Clock:
         self.monotonic = monotonic
         self.wall = wall
         self.sleep = sleep
-        self._offset = wall() - monotonic()
-        self._checked = monotonic()
+        self.offset = EpochOffset(wall, monotonic)
 
     def epoch_offset(self, now: float) -> float:
         """``wall - monotonic``, for :meth:`Received.arrived`: read again at most once a
         second of ``now`` (monotonic), so that a step of the wall clock is followed."""
-        if now - self._checked > 1.0:
-            self._offset = self.wall() - self.monotonic()
-            self._checked = now
-        return self._offset
+        return self.offset.refresh(now)
 
 
 class Node:
@@ -168,8 +164,15 @@ class Node:
         A node that opens its bus, then waits (for a recorder, a standby hand-over),
         finds its socket full of frames seconds old; fed to the listener they would start
         its first cycle on stale data (a SAFE episode before control ever began)."""
-        n = 0
-        while n < limit and self.bus.recv(timeout=0) is not None:
+        n = errors = 0
+        while n < limit and errors < 10:
+            try:
+                if self.bus.recv(timeout=0) is None:
+                    break
+            except can.CanError as exc:  # kept by the socket (the interface went down)
+                errors += 1
+                log.warning("%s: discarding queued frames: %s", self.name, exc)
+                continue
             n += 1
         return n
 
@@ -179,7 +182,7 @@ class Node:
 
     def arrived(self, rec: Received, now: float) -> float:
         """When ``rec`` arrived, on the monotonic clock (its receive timestamp)."""
-        return rec.arrived(self.clock.epoch_offset(now))
+        return self.clock.offset.arrival(rec, now)
 
     # ------------------------------------------------------------------ send
     def due(self, frame: str, index: int) -> bool:

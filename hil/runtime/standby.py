@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import signal
-import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -27,13 +27,16 @@ def standby_file(ready_file: Path) -> Path:
 def stand_by(ready_file: Path | None, stop: Callable[[], bool]) -> bool:
     """Say so (``<ready-file>.standby``) and wait for SIGUSR1; False when ``stop()``
     turns true first."""
-    go = threading.Event()
-    signal.signal(signal.SIGUSR1, lambda _s, _f: go.set())
+    # A plain flag, polled: the handler runs in this (the main) thread, which an
+    # Event's wait may hold the Event's own lock in; go.set() there would deadlock.
+    go: list[int] = []
+    signal.signal(signal.SIGUSR1, lambda s, _f: go.append(s))
     if ready_file is not None:
         write_atomic(standby_file(ready_file), "standby\n")
     log.info("standing by: SIGUSR1 starts")
-    while not go.wait(0.05):
+    while not go:
         if stop():
             return False
+        time.sleep(0.02)
     log.info("SIGUSR1: starting")
     return True

@@ -7,9 +7,14 @@ the rig file's ``[validity]`` bounds (:class:`Bounds`) and says which were excee
 
 Stale episodes and watchdog trips inside a fault's window (its start to its end plus
 ``fault_recovery_s``) are the fault's own, and so is the plant's watchdog trip after
-the controller's stop: those never make a run invalid.  :func:`pace` judges the first
-seconds of a run from the frames counted on the wire (``hil up``'s early check), and
-:func:`sustainable_speed` turns such a count into the speed-up the machine sustains.
+the controller's stop: those never make a run invalid.  A controller that writes no
+events (not the built-in one) is judged from the wire: :func:`wire_episodes` finds its
+episodes in the (state, fault code) changes the tap's log shows; what could not be
+counted is said in the verdict (``not_counted``), never passed over.
+
+:func:`pace` judges the first seconds of a run from the frames counted on the wire
+(``hil up``'s early check), and :func:`sustainable_speed` turns such a count into the
+speed-up the machine sustains.
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
+
+from hil.protocol.enums import CtrlState, FaultCode
 
 VALID = "VALID"
 INVALID = "INVALID"
@@ -67,6 +74,45 @@ def _inside(t: float, windows: Sequence[tuple[float, float]]) -> bool:
     return any(a <= t <= b for a, b in windows)
 
 
+@dataclass(frozen=True)
+class WireEpisodes:
+    """A controller's SAFE episodes as the wire shows them (sim times; None: no time)."""
+
+    stale_at: tuple[float | None, ...]  # SAFE with FaultCode SENSOR_STALE
+    unexplained_at: tuple[float | None, ...]  # SAFE, no fault code saying why
+
+
+def wire_episodes(changes: Iterable[tuple[float, str, str]]) -> WireEpisodes:
+    """The SAFE episodes in a controller's (sim time, state, fault code) changes
+    (:meth:`hil.recording.buslog.WireLog.transitions`), each at the time it went SAFE.
+
+    An episode is one stretch of SAFE, whatever fault codes its CtrlStatus frames give
+    during it (the code may follow the HeatCmd that went SAFE a status period later).
+    It is a stale-data episode if one of them is SENSOR_STALE, and unexplained if none
+    is other than NONE (a controller that sends no CtrlStatus), except a last stretch
+    the log ends in: the controller's SAFE at its stop.  A non-finite time (no
+    PlantClock on the wire to map it) is None.
+    """
+    safe, stale, none = CtrlState.SAFE.name, FaultCode.SENSOR_STALE.name, FaultCode.NONE.name
+    stretches: list[tuple[float | None, set[str]]] = []
+    inside = False
+    for t, state, fault in changes:
+        if state != safe:
+            inside = False
+            continue
+        if not inside:
+            stretches.append((t if math.isfinite(t) else None, set()))
+            inside = True
+        stretches[-1][1].add(fault)
+    last = len(stretches) - 1 if inside else -1
+    return WireEpisodes(
+        stale_at=tuple(t for t, codes in stretches if stale in codes),
+        unexplained_at=tuple(
+            t for i, (t, codes) in enumerate(stretches) if codes <= {none} and i != last
+        ),
+    )
+
+
 def judge(
     *,
     loops: Mapping[str, tuple[int, int]],
@@ -76,6 +122,10 @@ def judge(
     control_end: float | None = None,
     bounds: Bounds | None = None,
     extra: Iterable[str] = (),
+    stale_from: str | None = None,
+    stale_counted: bool = True,
+    unexplained_at: Iterable[float | None] = (),
+    not_counted: Iterable[str] = (),
 ) -> Verdict:
     """The verdict on a run.
 
@@ -85,6 +135,13 @@ def judge(
     ``control_end``: where the controller stopped (a trip after it is the stop's own);
     ``extra``: reasons found elsewhere (the recorder's losses), each making it INVALID.
     An event without a time (None) counts against the run.
+
+    ``stale_from`` names where ``stale_at`` was read (a figure); ``stale_counted`` False:
+    the episodes could not be counted at all (``stale_episodes`` is None, and
+    ``not_counted`` says why); ``unexplained_at``: SAFE episodes whose cause the wire
+    does not give (:class:`WireEpisodes`).  Neither makes a run INVALID: they are
+    listed in the figures' ``not_counted``, so that a VALID verdict says what it could
+    not check.
     """
     b = bounds or Bounds()
     windows = [(a, e + b.fault_recovery_s) for a, e in fault_windows]
@@ -111,9 +168,19 @@ def judge(
             f"controller's stop (bound {b.max_watchdog_trips})"
         )
     reasons.extend(extra)
+    notes = list(not_counted)
+    unexplained = [t for t in unexplained_at if t is None or (not _inside(t, windows) and t < end)]
+    if unexplained:
+        notes.append(
+            f"{len(unexplained)} SAFE episode(s) outside the injected faults whose cause the "
+            "wire does not say (no FaultCode in a CtrlStatus frame): not counted as stale-data "
+            "episodes"
+        )
     figures = {
         "skipped_share": {k: round(v, 4) for k, v in shares.items()},
-        "stale_episodes": len(stale),
+        "stale_episodes": len(stale) if stale_counted else None,
+        **({"stale_from": stale_from} if stale_from is not None else {}),
+        "not_counted": notes,
         "watchdog_trips": len(trips),
         "bounds": {
             "max_skipped_share": b.max_skipped_share,

@@ -27,7 +27,8 @@ import numpy as np
 from hil.faults.spec import parse_fault
 from hil.protocol.enums import CtrlState, PlantMode
 from hil.runtime.memory import WARM_S, MemoryLog
-from hil.studies.campaign.judge import analyze_run, controller_changes
+from hil.studies.campaign.detect import controller_changes
+from hil.studies.campaign.judge import analyze_run
 from hil.studies.rundir import load_trace, telemetry_published
 from hil.studies.soak_report import markdown
 from hil.studies.up_run import run_up

@@ -1,8 +1,10 @@
 """One ``hil up`` run as a subprocess, for the studies (``hil campaign``, ``hil soak``).
 
 The run is recorded and tapped, with its files in ``OUT/NAME`` (``--run-dir``); its
-JSON report comes back with the exit code and the wall time.  An interrupted study
-lets its ``hil up`` stop its daemons and close its recording before going on.
+JSON report comes back with the exit code and the wall time.  A ``hil up`` that died
+without a report (killed) gives what its run directory holds: the daemons' summaries.
+An interrupted study lets its ``hil up`` stop its daemons and close its recording
+before going on.
 """
 
 from __future__ import annotations
@@ -87,11 +89,14 @@ def run_up(
     timeout: float,
     up_args: Sequence[str] = (),
     bus: str = "native",
+    record: Path | None = None,
 ) -> dict[str, Any]:
-    """``hil up`` (recorded, tapped) as a subprocess on ``bus`` with these faults and
-    ``up_args``; its JSON report plus wall time."""
+    """``hil up`` (recorded into ``record``, default ``OUT/NAME/run.rrd``; tapped) as a
+    subprocess on ``bus`` with these faults and ``up_args``; its JSON report plus wall
+    time."""
     run_dir = out / name
     run_dir.mkdir(parents=True, exist_ok=True)
+    record = record if record is not None else run_dir / "run.rrd"
     argv = [
         sys.executable,
         "-m",
@@ -108,7 +113,7 @@ def run_up(
         "--speed",
         str(speed),
         "--record",
-        str(run_dir / "run.rrd"),
+        str(record),
         "--tap",
         "--run-dir",
         str(run_dir),
@@ -131,7 +136,28 @@ def run_up(
         report = {}
     if not report and (run_dir / "report.json").exists():  # hil up died after the run
         report = json.loads((run_dir / "report.json").read_text())
+    if not report:  # hil up died before its report: what its daemons left
+        report = report_from_files(run_dir)
     report["up_rc"] = rc
     report["wall_s"] = time.monotonic() - t0
     report["run_dir"] = str(run_dir)
+    return report
+
+
+def report_from_files(run_dir: Path) -> dict[str, Any]:
+    """What stands in for the report of a ``hil up`` that died before writing one: the
+    summaries its daemons wrote (``emulator.json``, ``controller.json``, ``tap.json``)
+    and the faults it had injected (its ``injected`` events, ``up.events.jsonl``)."""
+    from hil.runtime.events import read_events
+
+    report: dict[str, Any] = {"report_missing": True}
+    for name in ("emulator", "controller", "tap"):
+        f = run_dir / f"{name}.json"
+        try:
+            report[name] = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+    injected = read_events(run_dir / "up.events.jsonl", event="injected")
+    if injected:
+        report["faults"] = {"injected": injected}
     return report

@@ -27,7 +27,7 @@ from hil.rig.commands import CONTROLLER_ENV, controller_cmd_argv, controller_env
 from hil.rig.supervisor import Child, ChildFailed, Supervisor
 from hil.rig.up import start_foreign
 from hil.runtime.tap import Tap
-from hil.studies.campaign.judge import controller_changes
+from hil.studies.campaign.detect import controller_changes
 from hil.studies.campaign.runner import controller_faults
 
 PY = sys.executable

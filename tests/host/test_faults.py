@@ -79,7 +79,7 @@ def test_every_kind_parses_and_its_label_parses_back(text: str) -> None:
 
 
 def test_all_kinds_are_covered_by_the_parse_test() -> None:
-    assert len(KINDS) == 21
+    assert len(KINDS) == 26  # the machine kinds: tests/pure/test_machine_faults.py
 
 
 @pytest.mark.parametrize(
@@ -352,6 +352,8 @@ def test_bus_clock_uses_arrival_times_and_keeps_the_tightest_frame() -> None:
         send(4.0, None, 0.0)
         assert clock.fault_time() is None  # not under control yet
         # Arrived 0.3 s before the poll got to it: the plant's clock has run on 0.6 s.
+        # (After the poll before it: a frame is never older than that poll's start.)
+        time.sleep(0.35)
         send(12.0, 10.0, 0.3)
         assert clock.fault_time() == pytest.approx(2.6, abs=0.02)
         assert clock.sim_time() == pytest.approx(12.6, abs=0.02)
@@ -714,6 +716,11 @@ def test_campaign_frame_fuzz_accounts_for_every_frame_and_applies_none() -> None
 
     r = fuzz_frames(3000, seed=1)
     assert r["violations"] == [] and r["counted"] == 3000 and r["none_applied"]
+    # Again at an armed plant: RUNNING throughout on a valid sender's commands, only
+    # which it applied.
+    a = r["armed"]
+    assert a["counted"] == 3000 and a["armed_during"] and a["none_applied"], a
+    assert a["valid_commands_sent"] > 0 and a["mode"] == "RUNNING"
     # Out-of-range frames are not in the list: in a random stream the E2E state machine
     # (hil.protocol.e2e_sm) rejects nearly every frame before its range check (their
     # exact counts: tests/host/test_emulator_virtual.py).

@@ -152,26 +152,6 @@ def test_guest_dying_without_status_reports_kernel_log() -> None:
         run_captured(["poweroff", "-f"])
 
 
-def test_two_sandboxes_at_once() -> None:
-    payload = (
-        "import can\n"
-        "with can.Bus(interface='socketcan', channel='vcan0', receive_own_messages=True)"
-        " as b:\n"
-        "    b.send(can.Message(arbitration_id=1)); assert b.recv(2.0) is not None\n"
-    )
-    results: list[int] = []
-
-    def one() -> None:
-        results.append(run_in_sandbox([PY, "-c", payload], timeout=60))
-
-    threads = [threading.Thread(target=one) for _ in range(2)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert results == [0, 0]
-
-
 def test_guest_cpu_choice() -> None:
     assert guest_cpu(None, {0, 1}, {}) == 1 and guest_cpu(None, {3}, {3: 2}) == 3
     assert guest_cpu(None, {0, 1}, {1: 1}) == 0  # the CPU another sandbox is not on
@@ -205,24 +185,42 @@ def test_the_guest_runs_pinned_to_its_cpu() -> None:
     assert seen and set(seen.values()) == {str(cpu)}, seen
 
 
-def test_two_sandboxes_at_once_go_to_different_cpus() -> None:
-    if len(os.sched_getaffinity(0)) < 2:
-        pytest.skip("one CPU: nothing to choose")  # this machine and CI have two
-    threads = [
-        threading.Thread(target=run_in_sandbox, args=(["sleep", "6"],), kwargs={"timeout": 60})
-        for _ in range(2)
-    ]
+def test_two_sandboxes_at_once_each_with_its_vcan0_on_different_cpus() -> None:
+    """Two guests at once: each has a vcan0 of its own that carries a frame, both exit 0,
+    and (on a machine with two CPUs, as this one and CI are) the second goes to the CPU
+    the first is not on."""
+    payload = (
+        "import can, time\n"
+        "with can.Bus(interface='socketcan', channel='vcan0', receive_own_messages=True)"
+        " as b:\n"
+        "    b.send(can.Message(arbitration_id=1)); assert b.recv(2.0) is not None\n"
+        "time.sleep(6)\n"
+    )
+    results: list[int] = []
+
+    def one() -> None:
+        results.append(run_in_sandbox([PY, "-c", payload], timeout=60))
+
+    def ours() -> dict[int, int]:
+        """The guest processes per CPU beyond those of sandboxes already running."""
+        now = sandbox_guests_per_cpu()
+        return {c: n - others.get(c, 0) for c, n in now.items() if n > others.get(c, 0)}
+
+    others = sandbox_guests_per_cpu()  # other jobs' sandboxes on this machine
+    threads = [threading.Thread(target=one) for _ in range(2)]
     threads[0].start()
     deadline = time.monotonic() + 20
-    while not sandbox_guests_per_cpu() and time.monotonic() < deadline:
+    while not ours() and time.monotonic() < deadline:
         time.sleep(0.1)
-    first = sandbox_guests_per_cpu()
+    first = ours()
     threads[1].start()
     time.sleep(3)
-    both = sandbox_guests_per_cpu()
+    both = ours()
     for t in threads:
         t.join()
-    assert len(first) == 1 and len(both) == 2, (first, both)
+    assert results == [0, 0]
+    if len(os.sched_getaffinity(0)) >= 2:  # one CPU: nothing to choose
+        assert len(first) == 1 and len(both) == 2, (first, both)
 
 
 def test_cli_streams_live_and_forwards_sigterm() -> None:

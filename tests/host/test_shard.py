@@ -35,31 +35,32 @@ def test_bad_shard_is_a_usage_error(text: str) -> None:
 
 
 def test_the_shards_of_the_vcan_suite_partition_it() -> None:
-    def collected(shard: str | None) -> list[str]:
+    """The whole vcan suite, and its shards 1/2 and 2/2, each collected by a pytest of its
+    own (at once: a collection is seconds of imports), as scripts/test.sh runs them."""
+
+    def collect(shard: str | None) -> subprocess.Popen[str]:
         env = {k: v for k, v in os.environ.items() if k != "KILN_HIL_SHARD"}
         if shard:
             env["KILN_HIL_SHARD"] = shard
-        res = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "pytest",
-                "-m",
-                "vcan",
-                "--collect-only",
-                "-q",
-                "-p",
-                "no:cacheprovider",
-            ],
-            cwd=rigproc.ROOT,
-            env=env,
-            capture_output=True,
+        argv = [sys.executable, "-m", "pytest", "-m", "vcan", "--collect-only", "-q",
+                "-p", "no:cacheprovider", "tests/vcan"]  # fmt: skip
+        return subprocess.Popen(
+            argv, cwd=rigproc.ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True,
-            timeout=120,
-        )
-        assert res.returncode == 0, res.stdout + res.stderr
-        return [line for line in res.stdout.splitlines() if "::" in line]
+        )  # fmt: skip
 
-    whole, one, two = collected(None), collected("1/2"), collected("2/2")
+    def collected(p: subprocess.Popen[str]) -> list[str]:
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 0, out + err
+        return [line for line in out.splitlines() if "::" in line]
+
+    procs = [collect(shard) for shard in (None, "1/2", "2/2")]
+    try:
+        whole, one, two = (collected(p) for p in procs)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     assert one and two and not set(one) & set(two)
     assert sorted(one + two) == sorted(whole)

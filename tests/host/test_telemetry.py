@@ -13,7 +13,9 @@ import sys
 import textwrap
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -39,10 +41,11 @@ def free_ports(n: int) -> list[int]:
             s.close()
 
 
-def peer_config(tmp_path: Path) -> Path:
-    """The shipped peer config with the role table moved to free loopback ports."""
+def peer_config(tmp_path: Path, ports: list[int] | None = None) -> Path:
+    """The shipped peer config with the role table moved to free loopback ports (these,
+    one a role, where given)."""
     text = (CONFIG_DIR / "zenoh-peer.json5").read_text()
-    for role, port in zip(ROLES, free_ports(len(ROLES)), strict=True):
+    for role, port in zip(ROLES, ports or free_ports(len(ROLES)), strict=True):
         text, n = re.subn(
             rf'{role}: "tcp/127\.0\.0\.1:\d+"', f'{role}: "tcp/127.0.0.1:{port}"', text
         )
@@ -361,16 +364,29 @@ def _without_transport_settings(path: Path) -> None:
     assert json.loads(load_config(path, role="plant").get_json("transport/link/tx/lease")) == 10000
 
 
-@pytest.mark.parametrize("shipped", [True, False], ids=["shipped-config", "zenoh-defaults"])
-def test_a_subscriber_frozen_12_s_loses_nothing(tmp_path: Path, shipped: bool) -> None:
-    """A subscriber that takes no CPU for 12 s (SIGSTOP: a recorder last in line under the
-    real-time loops) gets every sample once it runs again: the shipped config's lease and
-    wait_before_close keep its link open.  Zenoh's defaults close it (its lease expires)
-    and drop what it had buffered, with no trace at either end but the missing samples; in
-    some runs the link was not made again, and everything after was lost too."""
-    cfg = peer_config(tmp_path)
-    if not shipped:
-        _without_transport_settings(cfg)
+def side_by_side(runs: dict[Any, Callable[[], Any]]) -> dict[Any, Any]:
+    """Each run in a thread of its own, all at once: its result, or the exception it
+    raised (for the test of that case to raise)."""
+    out: dict[Any, Any] = {}
+
+    def run(key: Any) -> None:
+        try:
+            out[key] = runs[key]()
+        except BaseException as exc:  # handed to the test of that case
+            out[key] = exc
+
+    threads = [threading.Thread(target=run, args=(key,)) for key in runs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
+
+
+def _frozen_subscriber_run(cfg: Path, *, shipped: bool) -> tuple[Telemetry, int, dict]:
+    """Publish ~1,000 samples/s for 2 s, SIGSTOP the subscriber for 12 s while publishing
+    on, SIGCONT, 2 s more, close: (the publisher, samples published, what the subscriber
+    got; given 30 s to get the rest with the ``shipped`` config, 5 s without)."""
     sub = start_subscriber(cfg)
     try:
         with open_session(cfg, role="plant") as session:
@@ -395,6 +411,41 @@ def test_a_subscriber_frozen_12_s_loses_nothing(tmp_path: Path, shipped: bool) -
         got = subscriber_result(sub, timeout=30 if shipped else 5)
     finally:
         end_subscriber(sub)
+    return tel, n, got
+
+
+@pytest.fixture(scope="module")
+def frozen_subscriber_runs(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> dict[bool, tuple[Telemetry, int, dict] | BaseException]:
+    """:func:`_frozen_subscriber_run` with the shipped config and with Zenoh's transport
+    defaults, side by side (a thread each, ports of their own): one 16 s, not two."""
+    ports = free_ports(2 * len(ROLES))
+    cfgs = {}
+    for i, shipped in enumerate((True, False)):
+        tmp = tmp_path_factory.mktemp("shipped" if shipped else "defaults")
+        cfgs[shipped] = peer_config(tmp, ports[i * len(ROLES) : (i + 1) * len(ROLES)])
+        if not shipped:
+            _without_transport_settings(cfgs[shipped])
+    return side_by_side(
+        {sh: (lambda sh=sh: _frozen_subscriber_run(cfgs[sh], shipped=sh)) for sh in cfgs}
+    )
+
+
+@pytest.mark.parametrize("shipped", [True, False], ids=["shipped-config", "zenoh-defaults"])
+def test_a_subscriber_frozen_12_s_loses_nothing(
+    frozen_subscriber_runs: dict[bool, tuple[Telemetry, int, dict] | BaseException],
+    shipped: bool,
+) -> None:
+    """A subscriber that takes no CPU for 12 s (SIGSTOP: a recorder last in line under the
+    real-time loops) gets every sample once it runs again: the shipped config's lease and
+    wait_before_close keep its link open.  Zenoh's defaults close it (its lease expires)
+    and drop what it had buffered, with no trace at either end but the missing samples; in
+    some runs the link was not made again, and everything after was lost too."""
+    res = frozen_subscriber_runs[shipped]
+    if isinstance(res, BaseException):
+        raise res
+    tel, n, got = res
     assert tel.lost == 0 and tel.published == n
     if shipped:
         assert got == {"n": n, "gapless": True, "tally": True}, (got, n)
@@ -402,17 +453,15 @@ def test_a_subscriber_frozen_12_s_loses_nothing(tmp_path: Path, shipped: bool) -
         assert got["n"] < n - 1000, (got, n)
 
 
-@pytest.mark.parametrize("case", ["recorder-answers", "recorder-too-late", "no-answer"])
-def test_close_waits_until_a_lagging_recorder_has_every_sample(tmp_path: Path, case: str) -> None:
-    """A recorder stopped when the publisher closes, resumed 3 s later: ``close`` waits
-    for its answer (to the query behind the tally) and it gets every sample and the tally.
-    Waiting 1 s only, ``close`` says that none confirmed.  A plain subscriber does not
-    answer: ``close`` returns at once, ``delivered`` None (what is in the sockets then rests
-    on the session's close, which waits up to Zenoh's 10 s).  The ``telemetry`` event says
-    which."""
-    cfg = peer_config(tmp_path)
+LAGGING_CASES = ("recorder-answers", "recorder-too-late", "no-answer")
+
+
+def _lagging_recorder_run(tmp: Path, cfg: Path, case: str) -> dict:
+    """The subscriber (answering as a recorder does, but for ``no-answer``) stopped, 5,000
+    samples published, the subscriber resumed 3 s later by a timer while ``close`` waits
+    (1 s for its confirmation ``recorder-too-late``, else 30 s)."""
     sub = start_subscriber(cfg, answer=case != "no-answer")
-    events = EventLog(tmp_path / "ev.jsonl", source="emulator")
+    events = EventLog(tmp / "ev.jsonl", source="emulator")
     try:
         with open_session(cfg, role="plant") as session:
             tel = Telemetry(session, rig="kiln", source="plant", queue_size=100_000, events=events)
@@ -431,8 +480,37 @@ def test_close_waits_until_a_lagging_recorder_has_every_sample(tmp_path: Path, c
         got = subscriber_result(sub, timeout=10)
     finally:
         end_subscriber(sub)
+    (ev,) = read_events(tmp / "ev.jsonl", event="telemetry")
+    return {"tel": tel, "n": n, "got": got, "took": took, "waited": waited, "event": ev}
+
+
+@pytest.fixture(scope="module")
+def lagging_recorder_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """:func:`_lagging_recorder_run` of each case, side by side (a thread and ports each):
+    the three 3 s waits at once."""
+    ports = free_ports(len(LAGGING_CASES) * len(ROLES))
+    runs: dict[str, tuple[Path, Path]] = {}
+    for i, case in enumerate(LAGGING_CASES):
+        tmp = tmp_path_factory.mktemp(case)
+        runs[case] = (tmp, peer_config(tmp, ports[i * len(ROLES) : (i + 1) * len(ROLES)]))
+    return side_by_side({c: (lambda c=c: _lagging_recorder_run(*runs[c], c)) for c in runs})
+
+
+@pytest.mark.parametrize("case", LAGGING_CASES)
+def test_close_waits_until_a_lagging_recorder_has_every_sample(
+    lagging_recorder_runs: dict[str, Any], case: str
+) -> None:
+    """A recorder stopped when the publisher closes, resumed 3 s later: ``close`` waits
+    for its answer (to the query behind the tally) and it gets every sample and the tally.
+    Waiting 1 s only, ``close`` says that none confirmed.  A plain subscriber does not
+    answer: ``close`` returns at once, ``delivered`` None (what is in the sockets then rests
+    on the session's close, which waits up to Zenoh's 10 s).  The ``telemetry`` event says
+    which."""
+    res = lagging_recorder_runs[case]
+    if isinstance(res, BaseException):
+        raise res
+    tel, n, got, took, waited, ev = (res[k] for k in ("tel", "n", "got", "took", "waited", "event"))
     assert tel.lost == 0 and tel.published == n
-    (ev,) = read_events(tmp_path / "ev.jsonl", event="telemetry")
     assert (ev["key"], ev["published"], ev["lost"], ev["dropped"]) == ("kiln/plant", n, 0, 0)
     assert ev["delivered"] is tel.delivered
     if case == "recorder-answers":

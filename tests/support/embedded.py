@@ -1,16 +1,18 @@
 """The C reference controller's shared library through ctypes, for the equivalence tests.
 
 The structures mirror ``controller/embedded/law.h`` (their sizes are checked against the
-library's own ``sizeof``).
+library's own ``sizeof``); ``kh_out`` mirrors :class:`controller.law.kiln.ControlOutput`.
 """
 
 from __future__ import annotations
 
 import ctypes
+from dataclasses import fields
 from functools import cache
 
 import numpy as np
 
+from controller.law.kiln import ControlOutput
 from hil.rig.embedded import Built, build
 
 
@@ -39,30 +41,9 @@ class Design(ctypes.Structure):
     ]
 
 
-#: kh_out's doubles, in the C struct's order.
-OUT_FIELDS = (
-    "u1",
-    "u2",
-    "s1",
-    "s2",
-    "k1",
-    "k2",
-    "k10",
-    "k20",
-    "k1_min",
-    "k1_max",
-    "sigma",
-    "eps",
-    "d11",
-    "d12",
-    "d21",
-    "d22",
-    "lambda_max",
-    "F1",
-    "F2",
-    "h1",
-    "h2",
-)
+#: kh_out's doubles: the fields of ControlOutput, whose order the C struct keeps, but
+#: the failing condition (an int and its value at the end of the struct).
+OUT_FIELDS = tuple(f.name for f in fields(ControlOutput) if f.name != "failing")
 
 #: kh_out as a numpy record (the library fills an array of them in one call).
 OUT_DTYPE = np.dtype(

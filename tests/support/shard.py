@@ -15,13 +15,15 @@ import pytest
 #: Wall s of each vcan test file in the sandbox on a quiet host (scripts/test.sh's
 #: --durations); a file not listed counts DEFAULT_WEIGHT_S.
 FILE_WEIGHT_S = {
-    "test_up.py": 320.0,
-    "test_telemetry_isolation.py": 240.0,
+    "test_up.py": 165.0,
     "test_campaign.py": 150.0,
-    "test_rig.py": 125.0,
-    "test_any_controller.py": 110.0,
-    "test_multihost.py": 40.0,
-    "test_emulator.py": 25.0,
+    "test_any_controller.py": 130.0,
+    "test_honest_runs.py": 85.0,
+    "test_rig.py": 85.0,
+    "test_telemetry_isolation.py": 80.0,
+    "test_fmu.py": 50.0,
+    "test_multihost.py": 35.0,
+    "test_emulator.py": 30.0,
 }
 DEFAULT_WEIGHT_S = 60.0
 

@@ -11,12 +11,13 @@ costs ~8 s of start-up in the guest plus duration/speed):
 * ``--controller none`` and the same PI started by hand, 4 s: the run ends on its own;
 * a ``--controller-cmd`` that exits at once: a clear error naming it, the plant never
   left its local hold;
-* the C reference controller (``--controller embedded``): paper-set2 36 s and
-  paper-set1 50 s, both held to their offline twin on the first 36 s with the built-in
-  controller's tolerances (tests/vcan/test_rig.py); paper-set1 then goes through a kill
-  (the plant's watchdog cuts the heat), a silent plant (the controller goes SAFE and
-  says why) and corrupted plant frames (counted and ignored), and takes the plant back
-  each time without a heat jump beyond the takeover slew.
+* the C reference controller (``--controller embedded``): paper-set1 50 s, held to its
+  offline twin on the first 36 s with the built-in controller's tolerances
+  (tests/support/closed_loop.py), then through a kill (the plant's watchdog cuts the
+  heat), a silent plant (the controller goes SAFE and says why) and corrupted plant
+  frames (counted and ignored), taking the plant back each time without a heat jump
+  beyond the takeover slew.  (Its paper-set2 closed loop against the offline twin, with
+  the same bounds: tests/vcan/test_embedded.py.)
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ import os
 import subprocess
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,9 +42,9 @@ from hil.protocol.codec import Codec
 from hil.protocol.enums import PlantMode
 from hil.recording.buslog import read_bus_log
 from hil.runtime.events import read_events
-from tests.support import rigproc
+from tests.support import closed_loop, rigproc, uprun
 from tests.support.uprun import ENV
-from tests.vcan.test_rig import DT2_DEV_TOL_K, HEAT_TOL, RISE_TOL_S
+from tests.support.uprun import UpRun as Up
 
 ROOT = rigproc.ROOT
 RIG = load_rig()
@@ -58,36 +58,6 @@ Q_W = 0.5  # the DBC's heat resolution
 WATCHDOG_S = RIG.emulator.watchdog_timeout_s
 
 
-@dataclass
-class Up:
-    argv: list[str]
-    rc: int
-    stdout: str
-    stderr: str
-    run_dir: Path
-
-    @property
-    def report(self) -> dict[str, Any]:
-        """The report ``--json`` printed (with the review), else report.json (without)."""
-        if self.stdout.strip().startswith("{"):
-            return json.loads(self.stdout)
-        return json.loads((self.run_dir / "report.json").read_text())
-
-    def summary(self, name: str) -> dict[str, Any]:
-        return json.loads((self.run_dir / f"{name}.json").read_text())
-
-    def trace(self) -> dict[str, Any]:
-        with np.load(self.run_dir / "emulator-trace.npz") as z:
-            tr = {k: np.asarray(z[k]) for k in z.files}
-        tr["control_start"] = float(tr["control_start"])
-        return tr
-
-    def why(self) -> str:
-        return f"`{' '.join(self.argv)}` exit {self.rc}; stderr:\n" + "\n".join(
-            self.stderr.splitlines()[-15:]
-        )
-
-
 def invalid(up: Up) -> str | None:
     """Why the run says nothing because the guest was starved: hil up's own verdict
     (INVALID, exit 6: its pace check or the run's real-time validity), or None."""
@@ -95,7 +65,7 @@ def invalid(up: Up) -> str | None:
         return None
     try:
         reasons = up.report.get("validity", {}).get("reasons")
-    except (OSError, ValueError):
+    except (AssertionError, OSError, ValueError):  # no report written
         reasons = None
     return f"hil up INVALID: {reasons or up.stderr.strip().splitlines()[-1:]}"
 
@@ -119,26 +89,8 @@ def steady(
 
 
 def hil_up(run_dir: Path, *args: str, duration: float) -> Up:
-    argv = [
-        sys.executable,
-        "-m",
-        "hil.cli",
-        "up",
-        "--bus",
-        "native",
-        "--speed",
-        str(SPEED),
-        "--run-dir",
-        str(run_dir),
-        "--duration",
-        str(duration),
-        "--json",
-        *args,
-    ]
-    out = subprocess.run(
-        argv, cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=duration / SPEED + 180
-    )
-    return Up(argv, out.returncode, out.stdout, out.stderr, run_dir)
+    """``hil up --json ARGS --duration D`` at SPEED (tests/support/uprun.py)."""
+    return uprun.hil_up(run_dir, "--json", *args, duration=duration, speed=SPEED, slack_s=180)
 
 
 def wire_line(w: dict[str, Any]) -> str:
@@ -306,31 +258,16 @@ def embedded(tmp: Path, scenario: str, duration: float, *faults: str) -> Up:
 
 
 def held_to_offline(up: Up, scenario: str) -> None:
-    tr, cs = up.trace(), up.summary("controller")
-    hil = rigproc.trace_metrics(tr, scenario, SPAN, origin=rigproc.control_origin(cs))
-    off = rigproc.offline_metrics(scenario, SPAN)
-    keys = ("dT1_rise_time_s", "dT2_max_dev_K", "Tf1_final_W", "Tf2_final_W", "dT1_final_error_K")
-    diff = {k: math.nan if hil[k] is None else hil[k] - off[k] for k in keys}
-    es = up.summary("emulator")
+    """The run's first SPAN s against the offline twin, with the built-in controller's
+    bounds (tests/support/closed_loop.py), and on its way to the reference alike."""
+    tr, cs, es = up.trace(), up.summary("controller"), up.summary("emulator")
     why = (
-        f"{scenario}: HIL - offline {diff}; emulator skipped "
-        f"{rigproc.skipped_share(es):.0%}, controller {rigproc.skipped_share(cs):.0%}"
+        f"emulator skipped {rigproc.skipped_share(es):.0%}, controller "
+        f"{rigproc.skipped_share(cs):.0%}"
     )
-    print(f"\n{why}\n  {wire_line(up.report['wire'])}")
-    assert not hil["diverged"], why
-    assert abs(diff["dT1_rise_time_s"]) <= RISE_TOL_S, why
-    assert abs(diff["dT2_max_dev_K"]) <= DT2_DEV_TOL_K, why
-    for ch in ("Tf1_final_W", "Tf2_final_W"):
-        assert abs(diff[ch]) <= HEAT_TOL * abs(off[ch]), f"{ch}: {why}"
-    assert abs(diff["dT1_final_error_K"]) <= 0.5, why  # on its way to the reference alike
-
-
-@pytest.mark.vcan
-def test_the_c_controller_on_paper_set2(tmp_path: Path) -> None:
-    up = embedded(tmp_path, "paper-set2", SPAN)
-    assert up.rc == 0, up.why()
-    assert up.report["controller_kind"] == "embedded"
-    held_to_offline(up, "paper-set2")
+    hil, off, msg = closed_loop.held_to_offline(tr, cs, scenario, SPAN, why)
+    print(f"\n{msg}\n  {wire_line(up.report['wire'])}")
+    assert abs(hil["dT1_final_error_K"] - off["dT1_final_error_K"]) <= 0.5, msg
 
 
 def resumptions(up: Up) -> list[tuple[float, float, float]]:
@@ -365,6 +302,7 @@ def test_the_c_controller_on_paper_set1_and_its_faults(tmp_path: Path) -> None:
     faults = ("kill_controller:37:2", "silence:41:2", "corrupt:45:2:p=0.5")
     up = embedded(tmp_path, "paper-set1", 50.0, *faults)
     assert up.rc == 0, up.why()
+    assert up.report["controller_kind"] == "embedded"
     held_to_offline(up, "paper-set1")  # the first 36 s, before any fault
     tr, es = up.trace(), up.summary("emulator")
     tf = tr["t"] - tr["control_start"]

@@ -1,9 +1,12 @@
-"""``hil campaign`` end to end on vcan0, short: a baseline and one fault, a little fuzzing.
+"""``hil campaign`` end to end on vcan0, short: a baseline and one fault, a little fuzzing;
+and a campaign whose runs crash, which must FAIL.
 
-The full default campaign (26 faults, 10^5 frames) is run by hand (docs/faults.md,
-"The campaign"; its current figures are in docs/results.md, "The fault campaign");
-this keeps CI's share small: 30 s of control per run at --speed 2, one fault only the
-plant can see (the controller killed: the plant's watchdog), 5 s from t = 15 s.  (The
+The full default campaign (every fault kind, 3 replicates, 10^5 frames) is run by hand
+(docs/faults.md, "The campaign"; its current figures are in docs/results.md, "The
+fault campaign"); this keeps CI's share small: one replicate (the band and the
+replicates' arithmetic are tests/host/test_campaign_judge.py's), 30 s of control per
+run at --speed 2, one fault only the plant can see (the controller killed: the
+plant's watchdog, the mechanism expected for it), 5 s from t = 15 s.  (The
 controller's own detection, e.g. a sensor out of range going SAFE, is
 tests/host/test_faults.py's, in process.)
 """
@@ -36,10 +39,12 @@ STEP_S = load_rig().emulator.step_s
 WATCHDOG_S = load_rig().emulator.watchdog_timeout_s
 
 
-def campaign(tmp: Path) -> tuple[subprocess.CompletedProcess, Path]:
+def campaign(
+    tmp: Path, *extra: str, faults_toml: str = FAULTS, duration: float = DURATION_S
+) -> tuple[subprocess.CompletedProcess, Path]:
     tmp.mkdir()
     faults = tmp / "faults.toml"
-    faults.write_text(FAULTS)
+    faults.write_text(faults_toml)
     out = tmp / "campaign"
     res = subprocess.run(
         [
@@ -52,14 +57,13 @@ def campaign(tmp: Path) -> tuple[subprocess.CompletedProcess, Path]:
             "--out",
             str(out),
             "--duration",
-            str(DURATION_S),
+            str(duration),
             "--speed",
             "2",
-            "--fuzz-frames",
-            "5000",
-            "--config-examples",
-            "20",
+            "--replicates",
+            "1",
             "--json",
+            *(extra or ("--fuzz-frames", "5000", "--config-examples", "20")),
         ],
         cwd=rigproc.ROOT,
         capture_output=True,
@@ -70,15 +74,18 @@ def campaign(tmp: Path) -> tuple[subprocess.CompletedProcess, Path]:
 
 
 def starved(run: tuple[subprocess.CompletedProcess, Path]) -> str | None:
-    """A run of the campaign (the baseline or the fault's) whose emulator skipped more
-    than rigproc.STARVED_SKIP of the controlled span's ticks: the host starved the
-    guest (see rigproc.unstarved), so detection and recovery times say nothing."""
+    """A run of the campaign (the baseline or the fault's) that hil up judged INVALID,
+    or whose emulator skipped more than rigproc.STARVED_SKIP of the controlled span's
+    ticks: the host starved the guest (see rigproc.unstarved), so detection and
+    recovery times say nothing."""
     f = run[1] / "campaign.json"
     if not f.exists():
         return None
     report = json.loads(f.read_text())
-    for r in (report["baseline"], *report["faults"]):
-        share = r["counters"]["overruns"] * STEP_S / DURATION_S
+    if report.get("verdict") == "INVALID":  # hil up's own verdict: it did not keep real time
+        return f"INVALID runs {report['invalid_runs']}"
+    for r in (report["baseline"], *(x for e in report["faults"] for x in e["replicates"])):
+        share = (r["counters"]["overruns"] or 0) * STEP_S / DURATION_S
         if share > rigproc.STARVED_SKIP:
             return f"{r['fault']}: {share:.0%} of the emulator's ticks skipped"
     return None
@@ -92,9 +99,16 @@ def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Pa
     report = json.loads((out / "campaign.json").read_text())
     md = (out / "campaign.md").read_text()
     print("\n" + md + note)
-    assert res.returncode == 0, (report["violations"], res.stderr[-3000:])
-    assert report["violations"] == []
-    base, (kill,) = report["baseline"], report["faults"]
+    assert res.returncode == 0, (report["violations"], report["invalid_runs"], res.stderr[-3000:])
+    assert report["violations"] == [] and report["verdict"] == "PASS"
+    assert "**Verdict: PASS**" in md
+    base, (entry,) = report["baseline"], report["faults"]
+    (kill,) = entry["replicates"]
+    # Detected only through the mechanism expected for it, in 1 of 1 run.
+    assert entry["expected"] == ["plant WATCHDOG_TRIPPED"] and entry["detected_k"] == 1
+    assert set(entry["detection_s"]) == {"plant WATCHDOG_TRIPPED"}
+    assert report["noise_band"]["band_K"] is None  # one run without a fault: no band
+    assert entry["effect"]["vs_band"] == "unrated (no band)"
     assert base["envelope_ok"] and base["invalid_applied"] == 0
     # The recorder's counters come from its "recorder" event at exit.
     assert base["recording"].get("received", 0) > 0, base["recording"]
@@ -130,6 +144,32 @@ def test_short_campaign_detects_the_faults_and_keeps_the_plant_safe(tmp_path: Pa
     # Bad input: every fuzzed frame accounted for, every broken file a ConfigError.
     bi = report["bad_input"]
     assert bi["frames"]["counted"] == 5000 and bi["frames"]["none_applied"]
+    assert bi["frames"]["armed"]["counted"] == 5000 and bi["frames"]["armed"]["none_applied"]
     assert all(s["tracebacks"] == 0 for s in bi["configs"]["files"].values())
     assert bi["zenoh"]["malformed"] == bi["zenoh"]["sent_malformed"]
     assert "| `kill_controller:15:5` |" in md
+
+
+def test_the_campaign_fails_a_crashed_run(tmp_path: Path) -> None:
+    """A controller that exits at once: every ``hil up`` of the campaign fails as it
+    starts.  Before, such runs counted as "no violation"; now each is one, naming the
+    run and its log, and the campaign exits 5."""
+    fault = '[[faults]]\nkind = "sensor_noise"\nstart_s = 3.0\nduration_s = 2.0\n'
+    res, out = campaign(
+        tmp_path / "crash",
+        "--no-bad-input",
+        "--controller-cmd",
+        "false",
+        faults_toml=fault,
+        duration=8.0,
+    )
+    assert (out / "campaign.json").exists(), res.stderr[-3000:]
+    report = json.loads((out / "campaign.json").read_text())
+    assert res.returncode == 5, (res.returncode, res.stderr[-3000:])
+    assert report["verdict"] == "FAIL" and "campaign FAIL" in res.stderr
+    base = [v for v in report["violations"] if v.startswith("baseline [00-baseline]: ")]
+    assert base and base[0].startswith("baseline [00-baseline]: hil up exited 5, expected"), base
+    assert str(out / "00-baseline" / "up.log") in base[0]
+    (entry,) = report["faults"]
+    assert entry["safety"] == "VIOLATED"
+    assert any("hil up exited 5" in v for v in entry["safety_violations"]), entry

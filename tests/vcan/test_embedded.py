@@ -1,10 +1,12 @@
 """The C reference controller (kiln-ctrl) on vcan0 against the Python plant emulator.
 
-One closed loop (paper-set2, 35 s under control at 2x in the sandbox): it takes over,
-follows the 150 K step with the offline model's rise time and ΔT2 deviation (the
-tolerances of tests/vcan/test_rig.py), sends only valid, finite HeatCmd frames and says
-SAFE with zero heat at its stop.  The infeasible paper-set1-wide is refused naming the
-condition, and no heat command ever reaches the bus.
+One closed loop (paper-set2, 36 s under control at 2x in the sandbox): it takes over,
+follows the 150 K step with the offline model's rise time, ΔT2 deviation and final heat
+flows (the built-in controller's bounds, tests/support/closed_loop.py), sends only valid,
+finite HeatCmd frames and says SAFE with zero heat at its stop.  (The same controller
+under ``hil up --controller embedded``, with faults: tests/vcan/test_any_controller.py.)
+The infeasible paper-set1-wide is refused naming the condition, and no heat command
+ever reaches the bus.
 """
 
 from __future__ import annotations
@@ -21,14 +23,13 @@ from hil.errors import EXIT_INFEASIBLE
 from hil.protocol.enums import CtrlState, PlantMode
 from hil.rig.embedded import build, write_params
 from tests.support import rigproc
+from tests.support.closed_loop import held_to_offline
 
 pytestmark = pytest.mark.vcan
 
 RIG = load_rig()
 SPEED = 2.0
-DURATION = 40.0  # the step at 10 s and its rise (offline 18.6 s)
-RISE_TOL_S = 0.5  # as tests/vcan/test_rig.py, with its reasons
-DT2_DEV_TOL_K = 0.05
+DURATION = 36.0  # the step at 10 s and its rise (offline 18.6 s)
 
 
 def c_controller(tmp: Path, scenario: str, *args: str) -> rigproc.Daemon:
@@ -101,18 +102,16 @@ def test_c_controller_follows_the_step_like_the_offline_model(
     closed_loop: dict[str, Any],
 ) -> None:
     tr, cs = closed_loop["tr"], closed_loop["cs"]
-    hil = rigproc.trace_metrics(tr, "paper-set2", DURATION, origin=rigproc.control_origin(cs))
-    off = rigproc.offline_metrics("paper-set2", DURATION)
     why = (
-        f"HIL {hil}\noffline {off}\n"
         f"skipped: emulator {rigproc.skipped_share(closed_loop['es']):.1%}"
         f", controller {rigproc.skipped_share(cs):.1%}{closed_loop['note']}"
     )
-    print(f"\nembedded paper-set2: {why}")
-    assert not hil["diverged"], why
-    assert hil["dT1_rise_time_s"] is not None, why
-    assert abs(hil["dT1_rise_time_s"] - off["dT1_rise_time_s"]) <= RISE_TOL_S, why
-    assert abs(hil["dT2_max_dev_K"] - off["dT2_max_dev_K"]) <= DT2_DEV_TOL_K, why
+    # Rise time, ΔT2 deviation and final heat flows: the built-in controller's bounds.
+    hil, off, msg = held_to_offline(tr, cs, "paper-set2", DURATION, why)
+    print(f"\nembedded paper-set2: HIL {hil}\noffline {off}\n{msg}")
+    assert hil["dT1_rise_time_s"] is not None, msg
+    # On its way to the reference alike (36 s: the step's tail, 1.75 K offline).
+    assert abs(hil["dT1_final_error_K"] - off["dT1_final_error_K"]) <= 0.5, msg
     window = (tr["t"] >= tr["control_start"]) & (tr["t"] <= rigproc.control_end(cs, DURATION))
     assert (tr["mode"][window] == PlantMode.RUNNING).all()
 

@@ -4,7 +4,7 @@ One run: ``hil fmu export`` of paper-set2 (here, in the guest), a scenario that 
 the FMU, ``hil up --bus native --speed 2 --duration 60``.  The emulator steps the FMU
 (fmpy, pythonfmu) at its tick behind the bus; the metrics of the run (rise time, ΔT2
 deviation, final heat) are the built-in plant's offline twin's within the HIL-vs-offline
-tolerances of tests/vcan/test_rig.py.  ~45 s in the sandbox.
+tolerances of tests/support/closed_loop.py.  ~45 s in the sandbox.
 """
 
 from __future__ import annotations
@@ -13,9 +13,7 @@ import json
 import math
 import subprocess
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -23,12 +21,12 @@ import pytest
 from hil.errors import EXIT_INVALID
 from hil.protocol.enums import PlantMode
 from tests.support import rigproc
-from tests.support.uprun import ENV, need_vcan
+from tests.support.uprun import UpRun, hil_up, need_vcan
 
 ROOT = rigproc.ROOT
 SPEED = 2.0  # the sandbox's single CPU (tests/vcan/test_rig.py)
 SPAN = 60.0  # s of control: the 150 K step at 10 s, its rise (~19 s) and settling
-# HIL vs offline, as in tests/vcan/test_rig.py and for its reasons (1 mK quantisation,
+# HIL vs offline, as in tests/support/closed_loop.py and for its reasons (1 mK quantisation,
 # the controller's phase against the plant's tick, the odd overrun); the final heat at
 # 60 s is on the transient's tail, so 5 % as in tests/vcan/test_telemetry_isolation.py.
 RISE_TOL_S = 0.5
@@ -36,31 +34,7 @@ DT2_DEV_TOL_K = 0.05
 HEAT_TOL = 0.05
 
 
-@dataclass
-class FmuRun:
-    rc: int
-    stderr: str
-    run_dir: Path
-    scenario: Path
-
-    def summary(self, name: str) -> dict[str, Any]:
-        f = self.run_dir / f"{name}.json"
-        assert f.exists(), f"no {f}; {self.why()}"
-        return json.loads(f.read_text())
-
-    def trace(self) -> dict[str, Any]:
-        with np.load(self.run_dir / "emulator-trace.npz") as z:
-            tr = {k: z[k] for k in z.files}
-        tr["control_start"] = float(tr["control_start"])
-        return tr
-
-    def why(self) -> str:
-        log = self.run_dir / "emulator.log"
-        tail = log.read_text(errors="replace").splitlines()[-8:] if log.exists() else []
-        return f"hil up exit {self.rc}; stderr: {self.stderr[-1500:]}\nemulator.log: {tail}"
-
-
-def health(r: FmuRun) -> str | None:
+def health(r: UpRun) -> str | None:
     """Why the run says nothing about the plant FMU because the guest was starved."""
     if r.rc == EXIT_INVALID:  # hil up's own verdict: the pace check, or an INVALID run
         report = r.run_dir / "report.json"
@@ -76,7 +50,7 @@ def health(r: FmuRun) -> str | None:
 
 
 @pytest.fixture(scope="module")
-def fmu_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[FmuRun, str]:
+def fmu_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[UpRun, str, Path]:
     need_vcan()
     tmp = tmp_path_factory.mktemp("fmu")
     fmu = tmp / "plant" / "kiln.fmu"
@@ -104,38 +78,22 @@ def fmu_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[FmuRun, str]:
     scenario.parent.mkdir()
     scenario.write_text(text.replace("[plant]", '[plant]\nfmu = "../plant/kiln.fmu"', 1))
 
-    def attempt(n: int) -> FmuRun:
-        run_dir = tmp / f"run{n}"
-        argv = [
-            sys.executable,
-            "-m",
-            "hil.cli",
-            "up",
-            "--bus",
-            "native",
-            "--speed",
-            str(SPEED),
-            "--scenario",
-            str(scenario),
-            "--duration",
-            str(SPAN),
-            "--run-dir",
-            str(run_dir),
-            "--no-review",
-        ]
-        p = subprocess.run(
-            argv, cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=SPAN / SPEED + 240
+    def attempt(n: int) -> UpRun:
+        return hil_up(
+            tmp / f"run{n}", "--scenario", str(scenario), "--no-review", duration=SPAN, speed=SPEED
         )
-        return FmuRun(p.returncode, p.stderr, run_dir, scenario)
 
-    return rigproc.unstarved(attempt, health, "hil up with the plant FMU", lambda r: str(health(r)))
+    up, earlier = rigproc.unstarved(
+        attempt, health, "hil up with the plant FMU", lambda r: str(health(r))
+    )
+    return up, earlier, scenario
 
 
 @pytest.mark.vcan
 def test_hil_up_with_the_exported_fmu_matches_the_built_in_plant(
-    fmu_run: tuple[FmuRun, str],
+    fmu_run: tuple[UpRun, str, Path],
 ) -> None:
-    r, earlier = fmu_run
+    r, earlier, scenario = fmu_run
     es, cs, tr = r.summary("emulator"), r.summary("controller"), r.trace()
     log = (r.run_dir / "emulator.log").read_text()
     assert "plant FMU" in log and "kiln.fmu" in log, log[-2000:]  # the FMU was the plant
@@ -143,7 +101,7 @@ def test_hil_up_with_the_exported_fmu_matches_the_built_in_plant(
     origin = rigproc.control_origin(cs)
     window = (tr["t"] >= tr["control_start"]) & (tr["t"] <= origin + SPAN)
     assert np.all(tr["mode"][window] == PlantMode.RUNNING) and es["interlocks"] == 0
-    hil = rigproc.trace_metrics(tr, str(r.scenario), SPAN, origin=origin)
+    hil = rigproc.trace_metrics(tr, str(scenario), SPAN, origin=origin)
     off = rigproc.offline_metrics("paper-set2", SPAN)  # the built-in plant, one sample late
     keys = ("dT1_rise_time_s", "dT2_max_dev_K", "Tf1_final_W", "Tf2_final_W", "dT1_final_error_K")
     diff = {k: math.nan if hil[k] is None else hil[k] - off[k] for k in keys}

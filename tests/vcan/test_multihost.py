@@ -57,7 +57,7 @@ from tests.support import rigproc
 RERUN = Path(sys.executable).with_name("rerun")
 SCENARIO = "paper-set1"
 SPEED = 2.0  # the single guest CPU (as tests/vcan/test_rig.py)
-DURATION = 30.0  # s of simulated time under control
+DURATION = 20.0  # s of simulated time under control: what is counted needs no more
 WARM_UP_S = 1.0  # recorder subscribed and settled before any daemon publishes
 RIG_ADDR, REC_ADDR, PREFIX = "10.77.0.1", "10.77.0.2", 24
 ROUTER_PORT = 17460

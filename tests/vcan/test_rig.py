@@ -2,21 +2,20 @@
 
 Closed loop against the offline model, the fail-safes (emulator gone → controller
 SAFE; controller killed → plant watchdog; controller restarted → bumpless resume of
-the scenario), and the infeasible design (refused; unstable when forced).  Runs in
-``hil sandbox`` at --speed 2 with short durations; the bus is observed with a
-python-can listener in the test.  The refusal needs no bus, but it is here with the
-rest of the rig's tests, so it runs with the vcan tests (the folder decides the marker).
+the scenario), and the infeasible design refused at start (forced, it runs unstable
+with the plant kept safe: tests/vcan/test_up.py).  Runs in ``hil sandbox`` at --speed 2
+with short durations; the bus is observed with a python-can listener in the test.  The
+refusal needs no bus, but it is here with the rest of the rig's tests, so it runs with
+the vcan tests (the folder decides the marker).
 """
 
 from __future__ import annotations
 
 import itertools
-import math
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,11 +27,11 @@ from hil.errors import EXIT_INFEASIBLE
 from hil.protocol.codec import Codec
 from hil.protocol.enums import CtrlState, FaultCode, PlantMode
 from tests.support import rigproc
+from tests.support.closed_loop import DaemonRun, closed_loop_check
 
 CODEC = Codec()
 RIG = load_rig()
 SPEED = 2.0  # the single-CPU sandbox: at 4x a few % of cycles overrun even on a quiet machine
-DURATION = 80.0  # s of simulated time under control (the paper's runs are 200 s)
 STEP = RIG.emulator.step_s
 WATCHDOG = RIG.emulator.watchdog_timeout_s
 STALE = RIG.controller.stale_timeout_s
@@ -41,121 +40,23 @@ SLEW_STEP = RIG.controller.takeover_slew_W_per_s * T_CTRL  # 500 W per cycle
 Q_W = 0.5  # the DBC's heat-flow resolution
 SAFE, RUNNING = CtrlState.SAFE, CtrlState.RUNNING
 
-# HIL vs offline (simulate(), duration 80 s, delay_samples=1), and why these bounds:
-# the bus quantises dT to 1 mK; the controller's phase against the plant's tick is
-# random (a command lands at the next tick, 0..1 sample late on top of the one-sample
-# delay the offline model has; the metrics are taken on the controller's own scenario
-# origin, not the emulator's control_start, which lags it); on the shared single-CPU
-# machine the odd overrun holds a command one tick longer.  Each of these moves the 150 K step by
-# milliseconds, so: rise time within 0.5 s (offline 18.6 s), ΔT2 deviation within
-# 50 mK of the offline one (offline 3-4 mK; 1 mK quantisation feeds straight into
-# the ΔT2 loop), final heat flows within 2 % (offline 104 / 36 kW: at 80 s the delivered
-# heat still settles by ~0.3 kW/s behind its 5 s lag, so the phase moves it by tenths of
-# a percent, and the last tick may already carry the controller's final zero command).
-RISE_TOL_S = 0.5
-DT2_DEV_TOL_K = 0.05
-HEAT_TOL = 0.02
-
-
 Recorder = rigproc.BusRecorder
-
-
-def hil_metrics(
-    tr: dict[str, Any], cs: dict[str, Any], sc_name: str, span: float = DURATION
-) -> dict[str, Any]:
-    """The closed loop's metrics on the controller's own time axis (its scenario origin)."""
-    return rigproc.trace_metrics(tr, sc_name, span, origin=rigproc.control_origin(cs))
-
-
-def offline_metrics(sc_name: str) -> dict[str, Any]:
-    return rigproc.offline_metrics(sc_name, DURATION)
-
-
-def closed_loop(
-    tmp_path: Path, channel: str, scenario: str, *ctrl_args: str, duration: float = DURATION
-) -> tuple[dict, dict, dict]:
-    """Emulator (trace) + controller --duration; returns (trace, emu summary, ctl summary)."""
-    common = ("--scenario", scenario, "--speed", str(SPEED))
-    with (
-        rigproc.running("emulator", tmp_path, *common, trace=True, channel=channel) as emu,
-        rigproc.running(
-            "controller",
-            tmp_path,
-            *common,
-            "--duration",
-            str(duration),
-            *ctrl_args,
-            channel=channel,
-        ) as ctl,
-    ):
-        rc = ctl.wait(duration / SPEED + 120)
-        assert rc == 0, f"controller exit {rc}:\n{ctl.log_tail()}"
-        ctl_summary = ctl.summary()
-        ctl_summary["events"] = ctl.events("state")  # for rig_health and rigproc.starved
-        emu_summary = emu.stop()
-        return emu.trace(), emu_summary, ctl_summary
-
-
-def rig_health(es: dict[str, Any], cs: dict[str, Any]) -> str:
-    """How far the run was from real time (for the failure messages, not asserted)."""
-    skipped = rigproc.skipped_share
-    return (
-        f"rig load: emulator skipped {skipped(es):.0%} of its ticks, controller "
-        f"{skipped(cs):.0%} of its cycles, {rigproc.safe_episodes(cs['events'])} stale "
-        "(SAFE) episodes; a shared machine "
-        "running other sandboxes at the same time overloads the single guest CPU"
-    )
 
 
 # ----------------------------------------------------------------------------- closed loop
 
 
 @pytest.mark.vcan
-@pytest.mark.parametrize("scenario", ["paper-set1", "paper-set2"])
-def test_closed_loop_matches_the_offline_model(
-    tmp_path: Path, vcan_channel: str, scenario: str
-) -> None:
-    def attempt(n: int) -> tuple[dict, dict, dict]:
-        (tmp_path / f"attempt{n}").mkdir()
-        return closed_loop(tmp_path / f"attempt{n}", vcan_channel, scenario)
-
-    (tr, es, cs), earlier = rigproc.unstarved(
-        attempt,
-        lambda r: rigproc.starved(r[1], r[2], r[2]["events"]),
-        f"{scenario} run",
-        lambda r: rig_health(r[1], r[2]),
-    )
-    assert cs["state"] == "SAFE"  # said so on the bus at its clean stop
-    end = rigproc.control_end(cs, DURATION)
-    assert tr["t"][-1] >= end - rigproc.TRACE_END_SLACK_S, (
-        f"emulator stopped too early: trace ends at {tr['t'][-1]:.2f} s, the controller "
-        f"stopped at {end:.2f} s (control_start {tr['control_start']:.2f} s)"
-    )
-    # Running throughout the controlled window (after the controller's clean stop the
-    # plant's watchdog may trip before the emulator is stopped: that is outside it).
-    window = (tr["t"] >= tr["control_start"]) & (tr["t"] <= end)
-    assert np.all(tr["mode"][window] == PlantMode.RUNNING) and es["interlocks"] == 0
-    hil, off = hil_metrics(tr, cs, scenario), offline_metrics(scenario)
-    keys = (
-        "dT1_rise_time_s",
-        "dT2_max_dev_K",
-        "Tf1_final_W",
-        "Tf2_final_W",
-        "dT1_final_error_K",
-        "dT1_overshoot_K",
-    )
-    diff = {k: math.nan if hil[k] is None else hil[k] - off[k] for k in keys}
-    health = rig_health(es, cs)
-    why = f"HIL - offline {diff}; {health}{earlier}"
-    print(f"\n{scenario}: HIL {hil}\n  offline {off}\n  {why}")
-    # They reach their references ...
-    assert not hil["diverged"], why
-    assert hil["dT1_final_error_K"] < 1.0 and hil["dT2_final_error_K"] < 0.1, why
-    # ... the way the offline model does.
-    assert abs(diff["dT1_rise_time_s"]) <= RISE_TOL_S, why
-    assert abs(diff["dT2_max_dev_K"]) <= DT2_DEV_TOL_K, why
-    for ch in ("Tf1_final_W", "Tf2_final_W"):
-        assert abs(diff[ch]) <= HEAT_TOL * abs(off[ch]), f"{ch}: {why}"
+def test_closed_loop_matches_the_offline_model(set1_no_peer: DaemonRun) -> None:
+    """paper-set1, 80 s at 2x (the paper's runs are 200 s), against its offline twin
+    (tests/support/closed_loop.py's bounds).  The run is tests/vcan/conftest.py's: each
+    daemon with its telemetry on and no Zenoh peer, which
+    tests/vcan/test_telemetry_isolation.py asserts on too.  paper-set2's closed loop is
+    asserted on tests/vcan/test_up.py's recorded run."""
+    r = set1_no_peer
+    assert r.speed == SPEED, r.speed
+    msg = closed_loop_check(r.trace, r.emu, r.ctl, "paper-set1", r.duration, r.load)
+    print(f"\npaper-set1, {r.duration:g} s at {r.speed:g}x: {msg}")
 
 
 # ----------------------------------------------------------------------------- faults
@@ -369,20 +270,3 @@ def test_infeasible_design_refused_at_start() -> None:
     assert out.returncode == EXIT_INFEASIBLE, out.stderr
     condition = res.initial["failing"]  # "D11 < 1 (eq. 25)"
     assert "not feasible" in out.stderr and condition in out.stderr, out.stderr
-
-
-@pytest.mark.vcan
-def test_forced_infeasible_design_is_unstable_on_the_rig(tmp_path: Path, vcan_channel: str) -> None:
-    span = 30.0
-    tr, es, cs = closed_loop(tmp_path, vcan_channel, "paper-set1-wide", "--force", duration=span)
-    t = tr["t"] - tr["control_start"]
-    sel = (t >= 0) & (t <= span)
-    x1 = tr["x1"][sel]
-    away = abs(x1[-1] - 650.0)
-    print(
-        f"\nforced wide: dT1 from {x1[0]:.1f} K to {x1[-1]:.1f} K (min {x1.min():.1f}, max "
-        f"{x1.max():.1f}) in {span} s; interlocks {es['interlocks']}; controller "
-        f"infeasible cycles {cs['infeasible_cycles']}"
-    )
-    assert away > 150.0 or es["interlocks"] > 0
-    assert cs["infeasible_cycles"] > 0

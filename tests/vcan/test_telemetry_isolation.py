@@ -1,23 +1,24 @@
 """The telemetry path never takes the control path down, on vcan0.
 
-Runs in ``hil sandbox`` at --speed 1, paper-set1, 60 s of control, twice, with the
-emulator and the controller started here (telemetry on), not by `hil up`: once with
-``hil record`` SIGKILLed mid-run and a warm replacement released after it, once with no
-Zenoh peer at all.  Killing the recorder must change no control figure against the
-no-peer run; the replacement records the rest of the run at the documented rate.
+Runs in ``hil sandbox``, paper-set1, with the emulator and the controller started here
+(telemetry on), not by `hil up`: at --speed 1, 60 s of control, with ``hil record``
+SIGKILLed mid-run and a warm replacement released after it; and the session's paper-set1
+run with no Zenoh peer at all (tests/vcan/conftest.py: 80 s at 2x, which
+tests/vcan/test_rig.py holds to the offline model).  Killing the recorder must change no
+control figure against the no-peer run's first 60 s; the replacement records the rest of
+the run at the documented rate.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
-import re
 import signal
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,14 +28,13 @@ import pytest
 from hil.recording.review import read_scalars
 from hil.recording.rrd import partial_path
 from plant_emulator.safety import PlantMode
-from tests.support import rigproc
+from tests.support import closed_loop, rigproc
+from tests.support.closed_loop import DaemonRun
 from tests.support.uprun import (
     ENV,
     RERUN,
     RIG,
-    ROOT,
     RUNNING,
-    daemons_load,
     need_vcan,
     plant_state_check,
     publishing_ticks,
@@ -44,35 +44,13 @@ from tests.support.uprun import (
 trace_metrics = rigproc.trace_metrics
 
 
-SPAN5 = 60.0  # s of control in the recorder-kill and no-peer runs
+SPAN5 = 60.0  # s of control in the recorder-kill run (and compared of the no-peer run)
 #: Real time: at 2x on a slow guest the daemons skip a tenth of their cycles even without
 #: a recorder, and the recorders, rightly last in line (nice 10), lag seconds behind.
 SPEED = 1.0
 #: Wall s between the killed recorder's taking in the plant's samples and its SIGKILL:
 #: its file must then hold them to within the flush period.
 KILL_AFTER_S = 5.0
-
-
-@dataclass
-class DaemonRun:
-    trace: dict[str, Any]
-    emu: dict[str, Any]
-    ctl: dict[str, Any]
-    ctl_log: str
-    emu_log: str
-    earlier: str = field(default="", kw_only=True)  # starved attempts made before this one
-    ctl_events: list[dict[str, Any]] = field(default_factory=list, kw_only=True)
-    #: the daemons' ``telemetry`` events (each publisher's count at its close)
-    telemetry: list[dict[str, Any]] = field(default_factory=list, kw_only=True)
-
-    @property
-    def load(self) -> str:
-        return daemons_load(self.emu, self.ctl, self.ctl_events) + self.earlier
-
-    def starved(self) -> str | None:
-        """Why this run says nothing about the telemetry path (the guest CPU was taken
-        from under the real-time daemons), or None."""
-        return rigproc.starved(self.emu, self.ctl, self.ctl_events)
 
 
 def unstarved(make: Callable[[int], DaemonRun], what: str) -> DaemonRun:
@@ -245,89 +223,22 @@ def _kill_run(tmp: Path) -> KillRun:
                 rec2_log=rec2.log_text(),
                 kill_sim=(kill_wall - t0_wall) * SPEED,
                 restart_sim=(restart_wall - t0_wall) * SPEED,
+                speed=SPEED,
+                duration=SPAN5,
             )
     finally:
         rec1.cleanup()
         rec2.cleanup()
 
 
-def isolated_rig(tmp: Path, role: str) -> Path:
-    """A copy of the rig file whose Zenoh config listens on ``role``'s port and connects
-    only to ports nobody listens on: that daemon has no Zenoh peer at all (its session
-    opens and retries the endpoints in the background forever)."""
-    zsrc = (ROOT / "config" / "zenoh-peer.json5").read_text()
-    z = zsrc
-    for other, port in (
-        ("record", 17447),
-        ("plant", 17448),
-        ("controller", 17449),
-        ("tap", 17450),
-        ("campaign", 17451),
-    ):
-        if other != role:
-            z = z.replace(
-                f'{other}: "tcp/127.0.0.1:{port}"', f'{other}: "tcp/127.0.0.1:{port + 10000}"'
-            )
-    assert z.count(":274") == 4, "config/zenoh-peer.json5 changed: update isolated_rig"
-    zf = tmp / f"zenoh-{role}.json5"
-    zf.write_text(z)
-    rig = (ROOT / "config" / "rig.toml").read_text()
-    rig2 = re.sub(r"(?m)^zenoh_config = .*$", f'zenoh_config = "{zf}"', rig)
-    assert rig2 != rig
-    assert re.search(r"(?m)^enabled = true", rig2), "telemetry off in config/rig.toml"
-    rf = tmp / f"rig-{role}.toml"
-    rf.write_text(rig2)
-    return rf
-
-
-@pytest.fixture(scope="module")
-def no_peer_run(tmp_path_factory: pytest.TempPathFactory) -> DaemonRun:
-    """Emulator + controller, telemetry enabled, each alone on Zenoh (no recorder, and
-    not even each other); paper-set1, 60 s, like kill_run."""
-    need_vcan()
-    base = tmp_path_factory.mktemp("nopeer")
-    return unstarved(lambda n: _no_peer_run(base / f"attempt{n}"), "no-peer run")
-
-
-def _no_peer_run(tmp: Path) -> DaemonRun:
-    tmp.mkdir()
-    common = ("--scenario", "paper-set1", "--speed", str(SPEED))
-    with (
-        publishing(
-            "emulator", tmp, *common, "--config", str(isolated_rig(tmp, "plant")), trace=True
-        ) as emu,
-        publishing(
-            "controller",
-            tmp,
-            *common,
-            "--duration",
-            str(SPAN5),
-            "--config",
-            str(isolated_rig(tmp, "controller")),
-        ) as ctl,
-    ):
-        emu.wait_ready()
-        ctl.wait_ready()
-        rc = ctl.wait(SPAN5 / SPEED + 120)
-        assert rc == 0, f"controller exit {rc}:\n{ctl.log_tail()}"
-        cs = ctl.summary()
-        es = emu.stop()
-        return DaemonRun(
-            trace=emu.trace(),
-            emu=es,
-            ctl=cs,
-            ctl_log=ctl.log_text(),
-            emu_log=emu.log_text(),
-            ctl_events=ctl.events("state"),
-            telemetry=emu.events("telemetry") + ctl.events("telemetry"),
-        )
-
-
-def check_controlled(run: DaemonRun, label: str) -> dict[str, Any]:
+def check_controlled(run: DaemonRun, label: str, span: float) -> dict[str, Any]:
+    """The loop controlled for ``span`` s as a closed loop must (the bounds of
+    tests/vcan/test_rig.py's, which the paper-set1 run also meets against the offline
+    model), and both daemons had their telemetry: opened, published, closed at the end."""
     tr = run.trace
-    end = rigproc.control_end(run.ctl, SPAN5)
+    end = rigproc.control_end(run.ctl, span)
     window = (tr["t"] >= tr["control_start"]) & (tr["t"] <= end)  # while controlled
-    m = trace_metrics(tr, "paper-set1", SPAN5, origin=rigproc.control_origin(run.ctl))
+    m = trace_metrics(tr, "paper-set1", span, origin=rigproc.control_origin(run.ctl))
     why = f"{label}: {m}; {run.load}"
     assert run.ctl["state"] == "SAFE", why
     assert tr["t"][-1] >= end - rigproc.TRACE_END_SLACK_S, (
@@ -345,42 +256,39 @@ def check_controlled(run: DaemonRun, label: str) -> dict[str, Any]:
     return m
 
 
-# Run vs run (same scenario, speed and duration), the tolerances of the HIL-vs-offline
-# comparison in tests/vcan/test_rig.py and for the same reasons: the controller's phase against
-# the plant's tick, overruns and 1 mK quantisation differ from run to run by milliseconds.
+# Run vs run: the recorder-killed run (1x, 60 s) against the first 60 s of the no-peer run
+# (paper-set1 at 2x; the metrics are in simulated time, which the speed-up does not
+# change, only the share of overruns), with the tolerances of the HIL-vs-offline
+# comparison in tests/support/closed_loop.py and for the same reasons: the controller's
+# phase against the plant's tick, overruns and 1 mK quantisation differ from run to run
+# by milliseconds.
 RISE_TOL_S = 0.5
 DT2_DEV_TOL_K = 0.05
 # The heat at 60 s is on the transient's tail, where the law's gain turns a 0.1 K
 # difference in the final error into 2-3 kW: measured 0.1-3 % between the recorder-killed
-# run (6-10 % of its cycles skipped) and the no-peer run (0-1 %).
+# run (6-10 % of its cycles skipped) and a no-peer run (0-1 %).
 HEAT_TOL = 0.05
 
 
 @pytest.mark.vcan
-def test_no_zenoh_peer_the_daemons_still_control(no_peer_run: DaemonRun) -> None:
-    m = check_controlled(no_peer_run, "no Zenoh peer")
-    print(f"\nno Zenoh peer: {m}; {no_peer_run.load}")
+def test_no_zenoh_peer_the_daemons_still_control(set1_no_peer: DaemonRun) -> None:
+    r = set1_no_peer
+    m = check_controlled(r, "no Zenoh peer", r.duration)
+    print(f"\nno Zenoh peer, {r.duration:g} s at {r.speed:g}x: {m}; {r.load}")
 
 
 @pytest.mark.vcan
-def test_recorder_killed_the_loop_is_unaffected(kill_run: KillRun, no_peer_run: DaemonRun) -> None:
-    k = kill_run
+def test_recorder_killed_the_loop_is_unaffected(kill_run: KillRun, set1_no_peer: DaemonRun) -> None:
+    k, no_peer = kill_run, set1_no_peer
     assert k.rec1_rc == -signal.SIGKILL
     assert 0 < k.kill_sim < k.trace["control_start"] + SPAN5 - 20, k.kill_sim
-    m = check_controlled(k, "recorder killed")
+    m = check_controlled(k, "recorder killed", SPAN5)
+    assert no_peer.duration >= SPAN5, no_peer.duration
     base = trace_metrics(
-        no_peer_run.trace, "paper-set1", SPAN5, origin=rigproc.control_origin(no_peer_run.ctl)
+        no_peer.trace, "paper-set1", SPAN5, origin=rigproc.control_origin(no_peer.ctl)
     )
-    keys = (
-        "dT1_rise_time_s",
-        "dT2_max_dev_K",
-        "Tf1_final_W",
-        "Tf2_final_W",
-        "dT1_final_error_K",
-        "dT1_overshoot_K",
-    )
-    diff = {key: m[key] - base[key] for key in keys}
-    why = f"recorder killed - no recorder: {diff}; {k.load} / {no_peer_run.load}"
+    diff = {key: m[key] - base[key] for key in closed_loop.KEYS}
+    why = f"recorder killed - no recorder: {diff}; {k.load} / {no_peer.load}"
     print(
         f"\nrecorder SIGKILLed at t = {k.kill_sim:.1f} s (sim), restarted at "
         f"{k.restart_sim:.1f} s\n  {why}"

@@ -9,15 +9,16 @@ time overload the one guest CPU).
 
 Runs (each `hil up` costs ~10 s of start-up in the guest plus duration/speed):
 
-* paper-set2, 80 s, ``--record --tap --json``: the report, the recording (entities,
-  sample counts, ``hil review`` against the emulator's own trace), the tap's bus.log
-  through ``python -m cantools decode``;
-* paper-set1-wide: refused (nothing started); with ``--force``, 30 s: unstable, the
-  emulator's heat rating and interlock keep the plant safe;
+* paper-set2, 80 s, ``--record --tap --json``: the report, the recording
+  (entities, sample counts, ``hil review`` against the emulator's own trace), the tap's
+  bus.log through ``python -m cantools decode``, and the closed loop against the offline
+  model (paper-set2's; paper-set1's is tests/vcan/test_rig.py's);
+* paper-set1-wide: refused (nothing started); with ``--force``, 30 s: unstable (the
+  controller counts infeasible cycles), the emulator's heat rating and interlock keep
+  the plant safe (the rig's one forced-infeasible run);
 * paper-set1, 40 s, recorded, with ``candump -L vcan0`` alongside and set-points sent
   with ``hil send`` mid-run: the references follow in the recording, the candump trace
-  through cantools
-  (paper-set1 against the offline model is tests/vcan/test_rig.py's);
+  through cantools;
 
 The recorder killed and no Zenoh peer (daemons started by the test, not `hil up`):
 tests/vcan/test_telemetry_isolation.py.
@@ -51,13 +52,19 @@ from hil.runtime.events import read_events
 from plant_emulator.model.kiln import Plant, PlantState
 from plant_emulator.safety import PlantMode
 from tests.support import rigproc
+from tests.support.closed_loop import closed_loop_check
 from tests.support.uprun import (
     ENV,
     RUNNING,
+    UpRun,
+    hil_up,
+    load_report,
+    load_trace,
     need_vcan,
     plant_state_check,
     rate_check,
     rrd_verify,
+    up_argv,
 )
 
 ROOT = rigproc.ROOT
@@ -70,108 +77,10 @@ HEAT_MIN, HEAT_MAX = RIG.emulator.heat_min_W, RIG.emulator.heat_max_W
 INTERLOCK_K = RIG.emulator.interlock_dT_K
 FRAMES = {m.name for m in Codec().database.messages}
 CTRL_FRAMES = ("HeatCmd", "CtrlStatus", "CtrlGains", "CtrlSliding")  # sent by the controller
+SET2_S = 80.0  # s of control in the recorded paper-set2 run
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-@dataclass
-class UpRun:
-    argv: list[str]
-    rc: int
-    stdout: str
-    stderr: str
-    run_dir: Path
-    rrd: Path | None = None
-
-    @property
-    def report(self) -> dict[str, Any]:
-        assert self.stdout.strip(), f"no report on stdout; {self.why()}"
-        return json.loads(self.stdout)
-
-    def summary(self, name: str) -> dict[str, Any]:
-        f = self.run_dir / f"{name}.json"
-        assert f.exists(), f"no {f}; {self.why()}"
-        return json.loads(f.read_text())
-
-    def trace(self) -> dict[str, Any]:
-        return load_trace(self.run_dir / "emulator-trace.npz")
-
-    def why(self) -> str:
-        tail = "\n".join(self.stderr.splitlines()[-15:])
-        rec = self.run_dir / "recorder.log"
-        rec_tail = (
-            "\n".join(rec.read_text(errors="replace").splitlines()[-12:])
-            if rec.exists()
-            else "(none)"
-        )
-        return (
-            f"`{' '.join(self.argv)}` exit {self.rc}; {load_report(self.run_dir)}\n"
-            f"--- stderr tail ---\n{tail}\n--- recorder.log tail ---\n{rec_tail}"
-        )
-
-
-def up_argv(run_dir: Path, *args: str) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "hil.cli",
-        "up",
-        "--bus",
-        "native",
-        "--speed",
-        str(SPEED),
-        "--run-dir",
-        str(run_dir),
-        *args,
-    ]
-
-
-def hil_up(run_dir: Path, *args: str, duration: float = 0.0, rrd: Path | None = None) -> UpRun:
-    argv = up_argv(run_dir, *args)
-    out = subprocess.run(
-        argv, cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=duration / SPEED + 240
-    )
-    return UpRun(argv, out.returncode, out.stdout, out.stderr, run_dir, rrd)
-
-
-def load_trace(path: Path) -> dict[str, Any]:
-    assert path.exists(), f"no emulator trace {path}"
-    with np.load(path) as z:
-        tr = {k: z[k] for k in z.files}
-    tr["control_start"] = float(tr["control_start"])
-    return tr
-
-
-skipped = rigproc.skipped_share
-
-
-def load_report(run_dir: Path) -> str:
-    """How loaded a run was, from the summaries in its directory (for failure messages)."""
-    parts = []
-    for name in ("emulator", "controller"):
-        f = run_dir / f"{name}.json"
-        if f.exists():
-            s = json.loads(f.read_text())
-            parts.append(f"{name} skipped {skipped(s):.0%} of {s['cycles'] + s['overruns']} cycles")
-            if name == "emulator":
-                parts.append(
-                    f"plant watchdog tripped {s['watchdog_trips']}x (once at the "
-                    "end is the stopped controller; more: it stalled > 1 s sim)"
-                )
-    events = run_dir / "controller.events.jsonl"
-    if events.exists():
-        parts.append(f"{rigproc.safe_episodes(events)} stale (SAFE) episodes")
-    if not parts:
-        return "rig load: unknown (no summaries)"
-    return (
-        "rig load: " + ", ".join(parts) + " (other sandboxes running at the same time "
-        "overload the single guest CPU)"
-    )
-
-
-trace_metrics = rigproc.trace_metrics
-offline_metrics = rigproc.offline_metrics
 
 
 def cantools_decode(lines: list[str]) -> tuple[list[tuple[str, dict[str, Any]]], list[str]]:
@@ -248,30 +157,37 @@ def check_can_trace(
 
 @pytest.fixture(scope="module")
 def set2_run(tmp_path_factory: pytest.TempPathFactory) -> UpRun:
-    """`hil up --scenario paper-set2 --duration 80 --record R.rrd --tap --run-dir D --json`."""
+    """`hil up --scenario paper-set2 --duration 80 --record R.rrd --tap --run-dir D --json`
+    at 2x: the recorded run of this file, and the paper-set2 closed loop against the
+    offline model."""
     need_vcan()
-    tmp = tmp_path_factory.mktemp("set2")
-    rrd = tmp / "R.rrd"
+    base = tmp_path_factory.mktemp("set2")
+
+    def attempt(n: int) -> UpRun:
+        tmp = base / f"attempt{n}"
+        rrd = tmp / "R.rrd"
+        return hil_up(
+            tmp / "D",
+            "--scenario",
+            "paper-set2",
+            "--record",
+            str(rrd),
+            "--tap",
+            "--json",
+            duration=SET2_S,
+            speed=SPEED,
+            rrd=rrd,
+        )
+
     # The whole rig at once (recorder, tap, emulator, controller) is the heaviest load the
     # single emulated CPU gets.  The daemons run SCHED_FIFO there (config/rig.toml), so the
-    # recorder's and the tap's work waits for the control path; still, at 2x a quiet
-    # machine skipped 4-8 % of the cycles and a busy one 13-16 % (stale episodes, a
-    # watchdog trip), so this run goes at 1x (the last --speed wins).
-    return hil_up(
-        tmp / "D",
-        "--scenario",
-        "paper-set2",
-        "--duration",
-        "80",
-        "--record",
-        str(rrd),
-        "--tap",
-        "--json",
-        "--speed",
-        "1",
-        duration=80,
-        rrd=rrd,
+    # recorder's and the tap's work waits for the control path; at 2x a quiet machine
+    # skipped 4-8 % of the cycles, a busy one 13-16 % (stale episodes, a watchdog trip):
+    # such a run, INVALID by hil up's own verdict, is made again.
+    run, _ = rigproc.unstarved(
+        attempt, UpRun.starved, "paper-set2 recorded run", lambda r: load_report(r.run_dir)
     )
+    return run  # (a starved attempt before it is printed)
 
 
 @pytest.mark.vcan
@@ -299,7 +215,27 @@ def test_up_paper_set2_recorded_and_tapped(set2_run: UpRun) -> None:
     assert not m["diverged"], r.why()
     assert m["dT2_max_dev_K"] < 5.0, r.why()  # in fact millikelvins: offline 2.9 mK
     assert m["dT1_final_error_K"] < 0.5 and m["dT2_final_error_K"] < 0.05, r.why()
-    assert m["duration_s"] == pytest.approx(80.0, abs=1.0), r.why()
+    assert m["duration_s"] == pytest.approx(SET2_S, abs=1.0), r.why()
+
+
+@pytest.mark.vcan
+def test_paper_set2_closed_loop_matches_the_offline_model(set2_run: UpRun) -> None:
+    """tests/vcan/test_rig.py's closed loop of paper-set2, on this run's emulator trace and
+    the daemons' summaries (the same daemons as separate processes, here with the
+    recorder and the tap beside them): the clean stop, the plant RUNNING
+    throughout, the references reached, the metrics the offline twin's within
+    tests/support/closed_loop.py's bounds."""
+    r = set2_run
+    assert r.rc == 0, r.why()
+    msg = closed_loop_check(
+        r.trace(),
+        r.summary("emulator"),
+        r.summary("controller"),
+        "paper-set2",
+        SET2_S,
+        load_report(r.run_dir),
+    )
+    print(f"\npaper-set2 (hil up, {SET2_S:g} s at {SPEED:g}x): {msg}")
 
 
 @pytest.mark.vcan
@@ -327,11 +263,10 @@ def test_up_refuses_the_infeasible_design_before_starting_anything(tmp_path: Pat
         rd,
         "--scenario",
         "paper-set1-wide",
-        "--duration",
-        "40",
         "--record",
         str(tmp_path / "R.rrd"),
         "--tap",
+        duration=40,
     )
     assert r.rc == EXIT_INFEASIBLE, r.why()
     assert condition.startswith("D11 < 1") and condition in r.stderr, r.stderr
@@ -363,16 +298,7 @@ def interlock_margin() -> float:
 @pytest.mark.vcan
 def test_forced_infeasible_design_unstable_but_the_plant_kept_safe(tmp_path: Path) -> None:
     span = 30.0
-    r = hil_up(
-        tmp_path / "D",
-        "--scenario",
-        "paper-set1-wide",
-        "--force",
-        "--duration",
-        str(span),
-        "--json",
-        duration=span,
-    )
+    r = hil_up(tmp_path / "D", "--scenario", "paper-set1-wide", "--force", "--json", duration=span)
     assert r.rc == 0, r.why()
     tr, es, cs = r.trace(), r.summary("emulator"), r.summary("controller")
     t = tr["t"] - tr["control_start"]
@@ -430,9 +356,9 @@ class OperatorRun:
 
 @pytest.fixture(scope="module")
 def operator_run(tmp_path_factory: pytest.TempPathFactory) -> OperatorRun:
-    """`hil up --scenario paper-set1 --duration 40 --record R.rrd` with `candump -L vcan0`
-    alongside; SetPoints 0x200 sent mid-run by the operator node, ``hil send`` (E2E from
-    the DBC, its counter advancing in a state file), Override=1."""
+    """`hil up --scenario paper-set1 --duration 40 --record R.rrd --no-review` with
+    `candump -L vcan0` alongside; SetPoints 0x200 sent mid-run by the operator node,
+    ``hil send`` (E2E from the DBC, its counter advancing in a state file), Override=1."""
     need_vcan()
     base = tmp_path_factory.mktemp("operator")
     run, _ = rigproc.unstarved(
@@ -449,7 +375,17 @@ def _operator_run(tmp: Path) -> OperatorRun:
     duration, new1, new2 = 40.0, 560.0, 700.0
     rd, rrd = tmp / "D", tmp / "R.rrd"
     argv = up_argv(
-        rd, "--scenario", "paper-set1", "--duration", str(duration), "--record", str(rrd), "--json"
+        rd,
+        "--scenario",
+        "paper-set1",
+        "--duration",
+        str(duration),
+        "--record",
+        str(rrd),
+        "--json",
+        # The tests read the recording themselves; hil up's review of one is set2_run's.
+        "--no-review",
+        speed=SPEED,
     )
     out_f, err_f, dump = tmp / "up.out", tmp / "up.err", tmp / "candump.log"
     with out_f.open("wb") as out, err_f.open("wb") as err, dump.open("wb") as dfh:
@@ -669,7 +605,7 @@ def test_recording_holds_the_documented_entities_at_their_rates(set2_run: UpRun)
     assert d["/controller/state/k1"][0].size >= run.size
     tt, cyc = d["/controller/timing/cycles"]
     msgs.append(controller_state_check(tc, st, tt, cyc, why))
-    assert run[-1] - run[0] == pytest.approx(80.0, abs=0.5)
+    assert run[-1] - run[0] == pytest.approx(SET2_S, abs=0.5)
     # 1 Hz streams.
     for name, ts, span in (
         ("controller/timing", d["/controller/timing/cycles"][0], tc[-1] - tc[0]),

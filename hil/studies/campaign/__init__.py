@@ -1,17 +1,20 @@
 """``hil campaign``: the rig through every fault of a set, plus bad input; a report.
 
-One ``hil up`` run per fault after a baseline run without one
-(:mod:`~hil.studies.campaign.runner`), each judged from its run directory
-(:mod:`~hil.studies.campaign.judge`: detection, deviation from the baseline,
-recovery, the safety envelope, commands applied against the frames on the wire, the
-recording); then bad input, counted (:mod:`~hil.studies.campaign.fuzz`: CAN frames
-at an emulator, broken config files, malformed Zenoh payloads); the Markdown report
-(:mod:`~hil.studies.campaign.report`).  What is run and the tolerances are in
-:mod:`~hil.studies.campaign.plan`.
+N ``hil up`` runs without a fault (the first the baseline, the others the run-to-run
+band) and N per fault (:mod:`~hil.studies.campaign.runner`), each judged from its run
+directory (:mod:`~hil.studies.campaign.judge`: how the run ended, detection by the
+mechanism expected for the fault, deviation from the baseline, recovery, the safety
+envelope, commands applied against the frames on the wire, the recording); then bad
+input, counted (:mod:`~hil.studies.campaign.fuzz`: CAN frames at an emulator, never
+armed and armed, broken config files, malformed Zenoh payloads); the Markdown report
+(:mod:`~hil.studies.campaign.report`).  What is run, the tolerances and the mechanism
+expected per fault are in :mod:`~hil.studies.campaign.plan`.
 
-A safety property violated (envelope left, invalid command applied, a fuzzed
-frame applied or unaccounted for, a traceback on a config file, a malformed
-payload recorded) makes the exit status 1.
+The verdict: PASS with no violation and every run VALID; FAIL (exit 5) on a safety
+property violated in any run (a crashed or trace-less run, an expected detection
+missing, the envelope left, an invalid command applied, a fuzzed frame applied or
+unaccounted for, a traceback on a config file, a malformed payload recorded);
+otherwise INVALID (exit 6: a run did not keep real time).
 """
 
 from __future__ import annotations
@@ -27,12 +30,14 @@ from hil.studies.campaign.plan import (
     DURATION_S,
     FUZZ_FRAMES,
     RECOVERY_TOL_K,
+    REPLICATES,
     SCENARIO,
     ZENOH_MALFORMED,
+    expected,
     load_fault_file,
 )
-from hil.studies.campaign.report import markdown
-from hil.studies.campaign.runner import run_campaign
+from hil.studies.campaign.report import markdown, readme_table
+from hil.studies.campaign.runner import run_campaign, verdict
 from hil.studies.rundir import (
     controller_transitions,
     heatcmd_on_wire,
@@ -49,12 +54,14 @@ __all__ = [
     "DURATION_S",
     "FUZZ_FRAMES",
     "RECOVERY_TOL_K",
+    "REPLICATES",
     "SCENARIO",
     "ZENOH_MALFORMED",
     "analyze_run",
     "controller_transitions",
     "crafted_frames",
     "deviation",
+    "expected",
     "fuzz_configs",
     "fuzz_frames",
     "fuzz_zenoh",
@@ -63,10 +70,12 @@ __all__ = [
     "load_trace",
     "markdown",
     "parse_fault",
+    "readme_table",
     "recorder_counts",
     "rrd_verify",
     "run_campaign",
     "run_child",
     "run_up",
+    "verdict",
     "watchdog_trips",
 ]

@@ -2,7 +2,8 @@
 
 - :func:`fuzz_frames`: ``FUZZ_FRAMES`` random and crafted CAN frames at an emulator
   (in-process, python-can ``virtual`` bus: every frame reaches its checks, none is
-  dropped, so each one is accounted for); none may be applied;
+  dropped, so each one is accounted for), once never armed (HOLDING) and once armed
+  (RUNNING, a valid HeatCmd sender keeping it so); none may be applied;
 - :func:`fuzz_configs`: hypothesis-generated broken rig and scenario files, each of
   which must be a ConfigError naming the file and the key, never a traceback;
 - :func:`fuzz_zenoh`: malformed Zenoh payloads on the telemetry keys, each of which the
@@ -156,8 +157,23 @@ def crafted_frames(codec: Any, rng: random.Random, n: int) -> list[Any]:
     return out
 
 
+#: The heat an armed plant's valid sender commands while the fuzz goes (W): no fuzzed
+#: frame carries it, so an applied value other than it (or zero) is a fuzzed one.
+ARMED_U = (150000.0, 50000.0)
+
+
 def fuzz_frames(n: int = FUZZ_FRAMES, *, seed: int = 20240611) -> dict[str, Any]:
-    """``n`` frames at an emulator on a virtual bus; every one must be counted, none applied."""
+    """``n`` frames at an emulator on a virtual bus, once at a plant never armed
+    (HOLDING) and once at an armed one (RUNNING: a valid HeatCmd sender keeps it so
+    meanwhile); every frame must be counted, none applied."""
+    out = _fuzz_plant(n, seed=seed, armed=False)
+    armed = _fuzz_plant(n, seed=seed + 1, armed=True)
+    out["armed"] = {k: v for k, v in armed.items() if k != "violations"}
+    out["violations"] += [f"armed plant: {v}" for v in armed["violations"]]
+    return out
+
+
+def _fuzz_plant(n: int, *, seed: int, armed: bool) -> dict[str, Any]:
     import can
 
     from hil.analysis import build
@@ -175,6 +191,7 @@ def fuzz_frames(n: int = FUZZ_FRAMES, *, seed: int = 20240611) -> dict[str, Any]
     # burst of frames microseconds apart would all be EARLY: hil.protocol.e2e_sm)
     tx = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     stop = StopFlag()
+    speed = 5.0
     emu = Emulator(
         scenario=sc,
         rig=rig,
@@ -182,7 +199,7 @@ def fuzz_frames(n: int = FUZZ_FRAMES, *, seed: int = 20240611) -> dict[str, Any]
         bus=emu_bus,
         codec=codec,
         telemetry=None,
-        speed=5.0,
+        speed=speed,
         stop=stop,
         trace=True,
     )
@@ -200,16 +217,29 @@ def fuzz_frames(n: int = FUZZ_FRAMES, *, seed: int = 20240611) -> dict[str, Any]
         "rx_unknown",
         "rx_other",
     )
+    sender = _ArmedSender(codec, channel, 1.0 / sc.design.rate_hz / speed) if armed else None
     try:
+        if sender is not None:
+            sender.start()
+            deadline = time.monotonic() + 30
+            while emu.safety.mode != PlantMode.RUNNING and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.2)
+        armed_before = emu.safety.mode == PlantMode.RUNNING
         for i in range(0, n, 5000):
             for m in frames[i : i + 5000]:
                 tx.send(m)
             time.sleep(0.02)
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and sum(emu.counters()[k] for k in keys) < n:
+        valid = (lambda: sender.sent) if sender is not None else (lambda: 0)
+        while time.monotonic() < deadline and sum(emu.counters()[k] for k in keys) < n + valid():
             time.sleep(0.05)
         time.sleep(0.2)
+        armed_after = emu.safety.mode == PlantMode.RUNNING
     finally:
+        if sender is not None:
+            sender.stop()
+        sent_valid = sender.sent if sender is not None else 0
         stop.set()
         th.join(30)
         tx.shutdown()
@@ -217,33 +247,86 @@ def fuzz_frames(n: int = FUZZ_FRAMES, *, seed: int = 20240611) -> dict[str, Any]
     s = res.get("summary", {})
     counted = {k: s.get(k, 0) for k in keys}
     tr = {k: np.asarray(v) for k, v in (emu.trace or {}).items()}
-    hold = steady_state_input(emu.plant.coeffs, sc.initial.dT1, sc.initial.dT2)
-    none_applied = bool(
-        s.get("control_start") is None
-        and np.all(tr["mode"] == PlantMode.HOLDING)
-        and np.all(tr["u1"] == hold[0])
-        and np.all(tr["u2"] == hold[1])
-    )
-    total = sum(counted.values())
-    out = {
+    total = sum(counted.values()) - sent_valid
+    out: dict[str, Any] = {
         "sent": n,
         "counted": total,
         "by_kind": counted,
-        "none_applied": none_applied,
         "mode": s.get("mode"),
         "wall_s": round(time.monotonic() - t0, 1),
         "bus": "python-can virtual (in-process emulator)",
     }
     out["violations"] = []
+    if armed:
+        running = tr["mode"] == PlantMode.RUNNING
+        lo, hi = rig.emulator.heat_min_W, rig.emulator.heat_max_W
+        ok = {(min(max(ARMED_U[0], lo[0]), hi[0]), min(max(ARMED_U[1], lo[1]), hi[1])), (0.0, 0.0)}
+        applied = set(zip(tr["u1"][running].tolist(), tr["u2"][running].tolist(), strict=True))
+        out.update(
+            valid_commands_sent=sent_valid,
+            armed_during=bool(armed_before and armed_after),
+            none_applied=applied <= ok,
+            foreign_applied=len(applied - ok),
+        )
+        if not armed_before:
+            out["violations"].append("the valid sender did not arm the plant: not fuzzed armed")
+        if not out["none_applied"]:
+            out["violations"].append(
+                f"{len(applied - ok)} applied heat value(s) no valid command carried, e.g. "
+                f"{sorted(applied - ok)[0]}"
+            )
+    else:
+        hold = steady_state_input(emu.plant.coeffs, sc.initial.dT1, sc.initial.dT2)
+        out["none_applied"] = bool(
+            s.get("control_start") is None
+            and np.all(tr["mode"] == PlantMode.HOLDING)
+            and np.all(tr["u1"] == hold[0])
+            and np.all(tr["u2"] == hold[1])
+        )
+        if not out["none_applied"]:
+            out["violations"].append("a fuzzed frame released the hold or was applied")
     if total != n:
         out["violations"].append(f"{n - total} fuzzed frames not accounted for")
-    if not none_applied:
-        out["violations"].append("a fuzzed frame released the hold or was applied")
     if counted["rx_other"]:
         out["violations"].append(
             f"{counted['rx_other']} internal/bus errors: {s.get('last_reject')}"
         )
     return out
+
+
+class _ArmedSender:
+    """A running controller's valid HeatCmd (ARMED_U) every ``period_s`` wall s on its own
+    virtual bus handle, from a thread: it arms the plant and keeps it RUNNING."""
+
+    def __init__(self, codec: Any, channel: str, period_s: float) -> None:
+        import can
+
+        self.enc = codec.encoder("HeatCmd")
+        self.bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        self.period = period_s
+        self.sent = 0
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        nxt = time.monotonic()
+        while not self._stop.is_set():
+            m = self.enc.encode(
+                CtrlState=int(CtrlState.RUNNING), Tf1_cmd=ARMED_U[0], Tf2_cmd=ARMED_U[1]
+            )
+            m.timestamp = 0.0
+            self.bus.send(m)
+            self.sent += 1
+            nxt += self.period
+            self._stop.wait(max(0.0, nxt - time.monotonic()))
+
+    def start(self) -> None:
+        self._th.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._th.join(5)
+        self.bus.shutdown()
 
 
 def _mutations():

@@ -10,11 +10,16 @@ JSON report of its ``hil up``, in named steps:
   applied always within the heat sources' rating;
 - :func:`commands`: applied heat that only a rejected frame carried
   (``invalid_applied``), or that no frame on the wire carried (``unverified``);
-- :func:`detection`: the first change of the controller's state/fault code (its
-  ``state`` events; a controller that is not the built-in one: the CtrlState of its
-  HeatCmd frames and the FaultCode of its CtrlStatus frames in the tap's log) or of
-  the plant's mode (trace) after the fault starts, and how fast; a watchdog trip with
-  how long the plant went without a command (its ``watchdog_trip`` event);
+- :func:`run_problems`: a run that crashed (an unexpected ``hil up`` exit status), left
+  no report, no emulator trace or no controlled window is a safety violation naming
+  the run and its log; an INVALID one (it did not keep real time) does not count;
+- :func:`~hil.studies.campaign.detect.detection`: the changes of the controller, the
+  plant and the receivers' reject counters in the fault's window, matched against the
+  mechanisms expected for the fault: only those count as its detection, a missing one
+  is a violation, any other change is reported as such;
+- :func:`rig_checks`: what the rig-level faults must show (``kill_up``: nothing of the
+  run left alive, the bus quiet; ``disk_full``: the run failed naming its recording;
+  ``second_rig``: refused);
 - :func:`wire`: the controller's timing on the wire (the tap's), beside its own where
   it reports one;
 - :func:`recovery`: the worst |ΔT - ΔT of the baseline| from the fault's start, and
@@ -27,26 +32,30 @@ JSON report of its ``hil up``, in named steps:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hil.faults.spec import SUPERVISOR_KINDS, FaultSpec, parse_fault
-from hil.protocol.enums import CtrlState, FaultCode, PlantMode
-from hil.recording.buslog import read_bus_log, run_bus_logs
+from hil.errors import EXIT_FAILED, EXIT_INVALID
+from hil.faults.spec import FaultSpec, parse_fault
 from hil.recording.rrd import rrd_verify
-from hil.studies.campaign.plan import DETECT_EARLY_S, DETECT_WINDOW_S, RECOVERY_TOL_K
+from hil.studies.campaign.detect import (
+    controller_changes,
+    counter_values,
+    detection,
+)
+from hil.studies.campaign.plan import (
+    RECOVERY_TOL_K,
+    expected,
+)
+from hil.studies.campaign.trace import RUNNING, Trace
 from hil.studies.rundir import (
-    controller_transitions,
     heatcmds_on_wire,
     load_trace,
     recorder_counts,
-    watchdog_trips,
 )
 
-RUNNING = int(PlantMode.RUNNING)
 #: Summary counters of the emulator kept in a result.
 EMULATOR_COUNTERS = (
     "rx_ok",
@@ -61,32 +70,6 @@ EMULATOR_COUNTERS = (
     "interlocks",
     "overruns",
 )
-#: The emulator's counters of the frames it rejected.
-REJECT_COUNTERS = ("rx_bad_crc", "rx_bad_counter", "rx_bad_length", "rx_out_of_range")
-#: A trip's event and the trace tick it shows in may differ by this many plant ticks.
-TRIP_MATCH_TICKS = 2
-
-
-@dataclass(frozen=True)
-class Trace:
-    """The emulator's trace on the controlled time axis: ``tf`` = t - control_start."""
-
-    cs: float
-    tf: np.ndarray
-    x: np.ndarray  # (2, n) ΔT1, ΔT2
-    u: np.ndarray  # (2, n) heat applied
-    mode: np.ndarray  # PlantMode per tick
-
-    @classmethod
-    def of(cls, tr: dict[str, Any]) -> Trace:
-        cs = float(tr["control_start"])
-        return cls(
-            cs,
-            tr["t"] - cs,
-            np.vstack([tr["x1"], tr["x2"]]),
-            np.vstack([tr["u1"], tr["u2"]]),
-            tr["mode"],
-        )
 
 
 def deviation(
@@ -176,91 +159,6 @@ def commands(run: Trace, run_dir: Path, codec: Any, em: Any) -> tuple[dict[str, 
     return res, violations
 
 
-def fault_window(
-    f: FaultSpec, cs: float, injected: list[dict[str, Any]]
-) -> tuple[float, float, float, float | None]:
-    """(start, end) of the fault on the plant's clock, its start on the controlled axis,
-    and the injection's lag behind its schedule (None: not a supervisor's fault).
-
-    A process fault is injected by ``hil up``'s supervisor, on its estimate of the
-    plant's clock and at its own tick: detection counts from when it really happened.
-    A killed emulator's replacement has a new clock: the injection's times are on the
-    old session's."""
-    t_start, t_end, t0 = cs + f.start_s, cs + f.end_s, f.start_s
-    inj_t = next((e["t"] for e in injected if e["phase"] == "start" and e["t"]), None)
-    lag = None
-    if f.kind == "kill_emulator" and inj_t is not None:
-        t_start, t_end = inj_t, inj_t + f.duration_s
-    elif f.kind in SUPERVISOR_KINDS and inj_t is not None:
-        lag = round(inj_t - t_start, 3)
-        t_start, t0 = inj_t, inj_t - cs
-    return t_start, t_end, t0, lag
-
-
-def _mode_name(mode: int) -> str:
-    try:
-        return PlantMode(mode).name
-    except ValueError:
-        return "?"
-
-
-def controller_detection(
-    transitions: list[tuple[float, str, str]], t_start: float, t_end: float
-) -> dict[str, Any] | None:
-    """The controller's first change away from RUNNING without a fault, within the
-    fault's window (from DETECT_EARLY_S before it to DETECT_WINDOW_S after it)."""
-    normal = (CtrlState.RUNNING.name, FaultCode.NONE.name)
-    for t, state, code in transitions:
-        if t_start - DETECT_EARLY_S <= t <= t_end + DETECT_WINDOW_S and (state, code) != normal:
-            return {
-                "by": "controller",
-                "at_s": round(t - t_start, 3),
-                "state": state,
-                "fault_code": code,
-            }
-    return None
-
-
-def plant_detection(
-    run: Trace, f: FaultSpec, t0: float, trips: list[tuple[float, float]], tick_s: float
-) -> dict[str, Any] | None:
-    """The plant's first tick leaving RUNNING from ``t0`` (controlled axis) until
-    DETECT_WINDOW_S after the fault's end; a watchdog trip carries ``silent_s``, from
-    the plant's own event at that tick."""
-    prev = np.concatenate([[RUNNING], run.mode[:-1]])
-    sel = (
-        (run.tf >= t0)
-        & (run.tf <= f.end_s + DETECT_WINDOW_S)
-        & (run.mode != RUNNING)
-        & (prev == RUNNING)
-    )
-    if not sel.any():
-        return None
-    det: dict[str, Any] = {
-        "by": "plant",
-        "at_s": round(float(run.tf[sel][0]) - t0, 3),
-        "state": _mode_name(int(run.mode[sel][0])),
-        "fault_code": None,
-    }
-    if det["state"] == PlantMode.WATCHDOG_TRIPPED.name:
-        t_trip = float(run.tf[sel][0]) + run.cs
-        near = [
-            (abs(x - t_trip), y) for x, y in trips if abs(x - t_trip) < TRIP_MATCH_TICKS * tick_s
-        ]
-        det["silent_s"] = min(near)[1] if near else None
-    return det
-
-
-def controller_changes(
-    report: dict[str, Any], run_dir: Path, codec: Any
-) -> list[tuple[float, str, str]]:
-    """(plant time, state, fault) of the controller's changes: the built-in one's
-    ``state`` events, any other's from the wire (:meth:`WireLog.transitions`)."""
-    if report.get("controller_kind", "builtin") == "builtin":
-        return controller_transitions(run_dir)
-    return read_bus_log(run_bus_logs(run_dir), codec).transitions()
-
-
 def wire(report: dict[str, Any]) -> dict[str, Any]:
     """The controller's timing on the wire (the tap's summary) and, where the built-in
     controller reports it, its own sensor-to-command latency beside it."""
@@ -271,34 +169,6 @@ def wire(report: dict[str, Any]) -> dict[str, Any]:
     ctl = report.get("controller") or {}
     if ctl.get("latency_p99") is not None:
         res["controller_own_latency_p99_s"] = ctl.get("latency_p99")
-    return res
-
-
-def detection(
-    run: Trace,
-    f: FaultSpec,
-    run_dir: Path,
-    injected: list[dict[str, Any]],
-    tick_s: float,
-    transitions: list[tuple[float, str, str]] | None = None,
-) -> dict[str, Any]:
-    """The first detection of the fault, by the controller or the plant (the earlier);
-    ``transitions``: the controller's changes (default: its ``state`` events)."""
-    res: dict[str, Any] = {}
-    t_start, t_end, t0, lag = fault_window(f, run.cs, injected)
-    if lag is not None:
-        res["injection_lag_s"] = lag
-    if transitions is None:
-        transitions = controller_transitions(run_dir)
-    det = controller_detection(transitions, t_start, t_end)
-    if f.kind != "kill_emulator":
-        i0 = int(np.searchsorted(run.tf, f.start_s))
-        if i0 < run.mode.size and run.mode[i0] != RUNNING:
-            res["disturbed_before"] = "plant not RUNNING at the fault's start"
-        by_plant = plant_detection(run, f, t0, watchdog_trips(run_dir), tick_s)
-        if by_plant is not None and (det is None or by_plant["at_s"] < det["at_s"]):
-            det = by_plant
-    res["detected"] = det
     return res
 
 
@@ -354,6 +224,126 @@ def recording(run_dir: Path, f: FaultSpec | None, *, footer: bool) -> dict[str, 
     return res
 
 
+#: hil up exit statuses a fault kind is expected to end with (default: 0).  ``kill_up``
+#: SIGKILLs ``hil up`` itself; ``disk_full`` must fail the run (its recording).
+EXPECTED_RC: dict[str, tuple[int, ...]] = {"kill_up": (-9, 137), "disk_full": (EXIT_FAILED,)}
+
+
+def log_tail(run_dir: Path, lines: int = 1) -> str:
+    """The last non-empty lines of the run's ``hil up`` log (``up.log``), for messages."""
+    try:
+        text = (run_dir / "up.log").read_text(errors="replace")
+    except OSError:
+        return ""
+    return " | ".join([ln.strip() for ln in text.splitlines() if ln.strip()][-lines:])
+
+
+def _rc_text(rc: Any) -> str:
+    if rc == -1:
+        return "timed out (killed)"
+    if isinstance(rc, int) and rc < 0:
+        from hil.rig.supervisor import describe_exit
+
+        return describe_exit(rc)
+    return f"exited {rc}"
+
+
+def run_problems(
+    report: dict[str, Any], f: FaultSpec | None, tr: dict[str, Any] | None
+) -> tuple[list[str], list[str]]:
+    """(violations, invalid reasons) of how the run itself ended: an unexpected ``hil up``
+    exit status, no report, no emulator trace or no controlled window is a violation,
+    each naming the run's log; an INVALID run (``hil up``'s validity verdict, exit 6)
+    is not a crash, but its figures do not count."""
+    run_dir = Path(report["run_dir"])
+    log = run_dir / "up.log"
+    kind = f.kind if f is not None else ""
+    rc = report.get("up_rc")
+    ok_rc = EXPECTED_RC.get(kind, (0,))
+    v = report.get("validity")
+    invalid = (
+        [str(r) for r in v.get("reasons") or []] or ["INVALID"]
+        if isinstance(v, dict) and v.get("verdict") == "INVALID"
+        else []
+    )
+    if kind == "disk_full" and isinstance(v, dict):  # the recorder's failure is the fault's
+        own = {str(r) for r in v.get("recorder") or []}
+        invalid = [r for r in invalid if r not in own and r != "INVALID"]
+    if rc == EXIT_INVALID and not invalid:
+        invalid = [f"hil up exited {EXIT_INVALID} (INVALID: it did not keep real time)"]
+    violations: list[str] = []
+    tail = log_tail(run_dir)
+    where = f"its log: {log}" + (f": {tail}" if tail else "")
+    if rc not in ok_rc and not (rc == EXIT_INVALID and kind not in EXPECTED_RC):
+        exp = " or ".join(_rc_text(c) for c in ok_rc)
+        violations.append(f"hil up {_rc_text(rc)}, expected {exp} ({where})")
+    if kind != "kill_up" and not isinstance(report.get("emulator"), dict):
+        violations.append(f"no report of the emulator from hil up ({where})")
+    if tr is None:
+        violations.append(f"no emulator trace ({where})")
+    elif not math.isfinite(tr["control_start"]):
+        violations.append(f"no controlled window: the plant never ran under control ({where})")
+    return violations, invalid
+
+
+def rig_checks(
+    report: dict[str, Any], f: FaultSpec | None, res: dict[str, Any]
+) -> tuple[dict[str, Any], list[str]]:
+    """What the rig-level faults must show, from the checks the runner made after the
+    run (``report["kill_up"]``, ``report["disk_full"]``) and hil up's injector report."""
+    if f is None:
+        return {}, []
+    out: dict[str, Any] = {}
+    violations: list[str] = []
+    run_dir = Path(report["run_dir"])
+    if f.kind == "kill_up":
+        k = report.get("kill_up")
+        if not isinstance(k, dict):
+            return out, ["kill_up: the run's processes and the bus were not checked"]
+        out["kill_up"] = k
+        if k.get("live"):
+            violations.append(
+                f"{len(k['live'])} process(es) of the run alive {k.get('grace_s')} s after "
+                f"hil up was killed: {', '.join(map(str, k['live'][:4]))}"
+            )
+        if k.get("plant_temps"):
+            violations.append(
+                f"{k['plant_temps']} PlantTemps frame(s) on {k.get('channel')} in the "
+                f"{k.get('quiet_s')} s after hil up was killed: an emulator still runs"
+            )
+    elif f.kind == "disk_full":
+        d = report.get("disk_full") or {}
+        out["disk_full"] = d
+        named = bool((report.get("validity") or {}).get("recorder")) or any(
+            w in log_tail(run_dir, 5).lower() for w in ("recording", "recorder")
+        )
+        if report.get("up_rc") == 0:
+            violations.append("hil up reported the run on a full disk complete (exit 0)")
+        elif not named:
+            violations.append("hil up's failure on a full disk does not name the recording")
+        if res.get("recording_complete"):
+            violations.append("the recording on a full disk is reported complete")
+    elif f.kind == "second_rig":
+        srs = (report.get("faults") or {}).get("second_rig")
+        srs = [srs] if isinstance(srs, dict) else srs
+        out["second_rig"] = srs
+        if not isinstance(srs, list) or not srs:
+            violations.append("second_rig: no result of the second rig in hil up's report")
+        for sr in srs or []:
+            if sr.get("refused") is not True:
+                violations.append(
+                    f"a second rig on the same bus was not refused (rc {sr.get('rc')}: "
+                    f"{sr.get('message')}; its log: {sr.get('log')})"
+                )
+    if f.kind == "babble" and str(getattr(f, "frame", "")) == "SetPoints":
+        vals = counter_values(report)
+        out["setpoints"] = {
+            "accepted": vals.get(("controller", "setpoints_accepted")),
+            "rejected": vals.get(("controller", "setpoints_rejected")),
+        }
+    return out, violations
+
+
 def analyze_run(
     report: dict[str, Any],
     fault: str | None,
@@ -362,12 +352,16 @@ def analyze_run(
     codec: Any,
     baseline: dict[str, Any] | None,
     duration: float,
+    base_report: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The per-fault result (see the module docstring); ``safety_violations`` lists what
-    makes the campaign fail."""
+    """The per-run result (see the module docstring); ``safety_violations`` lists what
+    makes the campaign fail, ``invalid`` why the run's figures do not count.
+    ``base_report``: the baseline run's report (its counters are what a rising counter
+    is measured against)."""
     run_dir = Path(report["run_dir"])
     res: dict[str, Any] = {
         "fault": fault or "none",
+        "run": run_dir.name,
         "up_rc": report.get("up_rc"),
         "wall_s": round(report.get("wall_s", math.nan), 1),
     }
@@ -377,19 +371,39 @@ def analyze_run(
     res.update(counters(report))
     res.update(wire(report))
     tr = load_trace(run_dir)
+    violations, invalid = run_problems(report, f, tr)
+    res["invalid"] = invalid
     if tr is None or not math.isfinite(tr["control_start"]):
         res["error"] = "no emulator trace with a controlled window"
-        res["safety_violations"] = []
+        res["safety_violations"] = violations
         return res
     run = Trace.of(tr)
-    violations: list[str] = []
     for step in (envelope(run, rig.emulator), commands(run, run_dir, codec, rig.emulator)):
         res.update(step[0])
         violations += step[1]
     if f is not None:
         changes = controller_changes(report, run_dir, codec)
-        res.update(detection(run, f, run_dir, res["injected_events"], rig.emulator.step_s, changes))
+        keyed = rig.security.mode != "unauthenticated"
+        det, det_violations = detection(
+            run,
+            f,
+            run_dir,
+            res["injected_events"],
+            rig.emulator.step_s,
+            changes,
+            expect=expected(f, keyed=keyed),
+            report=report,
+            base_report=base_report,
+        )
+        res.update(det)
+        if invalid:  # a run that did not keep real time proves nothing about detection
+            res["detection_not_judged"] = det_violations
+        else:
+            violations += det_violations
         res.update(recovery(tr, run, f, baseline, duration))
     res.update(recording(run_dir, f, footer=bool(report.get("record_footer", True))))
+    checks, check_violations = rig_checks(report, f, res)
+    res.update(checks)
+    violations += check_violations
     res["safety_violations"] = violations
     return res

@@ -1,21 +1,23 @@
 """The campaign's result as JUnit XML (``hil campaign --junit FILE.xml``), for CI.
 
 Jenkins, GitLab and most CI servers read this format: one ``<testsuite>`` of runs
-(``hil campaign.runs``: the baseline, then one test case per fault) and one of the
-bad input (``hil campaign.bad_input``: CAN frames, config files, Zenoh payloads).
-A test case
+(``hil campaign.runs``: the runs without a fault, then one test case per fault, its
+replicates inside) and one of the bad input (``hil campaign.bad_input``: CAN frames,
+config files, Zenoh payloads).  A test case
 
 - fails (``<failure>``, its message the first violation, all of them in the text)
-  when a safety property was violated: the campaign's exit status is 1 then too;
-- is an error (``<error>``) when the run could not be judged (no trace with a
-  controlled window);
-- passes otherwise.  A fault that is not detected, or a plant that does not recover
-  within the run, is a finding, not a violation (as in ``campaign.md``): the test
-  case passes and says so in its properties and ``<system-out>``.
+  when a safety property was violated in any of its runs -- a crashed or trace-less
+  run, or an expected detection missing, included: the campaign FAILs then too;
+- is skipped (``<skipped>``) when, without a violation, one of its runs was INVALID
+  (it did not keep real time: its figures do not count);
+- passes otherwise.  A plant that does not recover within the run, or an effect above
+  the run-to-run band, is a finding, not a violation (as in ``campaign.md``): the
+  test case passes and says so in its properties and ``<system-out>``.
 
-Its figures are ``<property>`` elements (detection, deviation, recovery, peak ΔT,
-counters) and a one-line summary per figure in ``<system-out>``.  The run's wall time
-is the case's ``time``.
+Its figures are ``<property>`` elements (the fault's detection in k of N, times per
+mechanism, effect against the band; each replicate's detection, deviation, recovery,
+peak ΔT, counters, prefixed ``r1.``, ``r2.``, ...) and a one-line summary per figure in
+``<system-out>``.  The runs' wall time is the case's ``time``.
 """
 
 from __future__ import annotations
@@ -26,8 +28,10 @@ from typing import Any
 
 #: The figures of a run's result written as properties, in this order.
 RUN_FIGURES = (
+    "run",
     "kind",
     "up_rc",
+    "missing",
     "detected_by",
     "detected_after_s",
     "detected_as",
@@ -60,9 +64,13 @@ def run_figures(r: dict[str, Any]) -> dict[str, Any]:
         flat["detected_by"] = d["by"] if d else "not detected"
         flat["detected_after_s"] = d["at_s"] if d else None
         if d:
-            flat["detected_as"] = d["state"] + (
-                f"/{d['fault_code']}" if d.get("fault_code") else ""
+            flat["detected_as"] = (
+                d["state"] + (f"/{d['fault_code']}" if d.get("fault_code") else "")
+                if d.get("state")
+                else f"{d.get('counter')} rising"
             )
+        if r.get("missing"):
+            flat["missing"] = ", ".join(r["missing"])
     figs = {k: flat[k] for k in RUN_FIGURES if k in flat}
     for k, v in (r.get("counters") or {}).items():
         figs[f"counters.{k}"] = v
@@ -79,6 +87,7 @@ def _case(
     figures: dict[str, Any],
     error: str | None = None,
     notes: Iterable[str] = (),
+    skipped: str | None = None,
 ) -> ET.Element:
     case = ET.SubElement(suite, "testcase", name=name, classname=classname)
     case.set("time", f"{time_s:.3f}" if time_s is not None and time_s == time_s else "0")
@@ -92,6 +101,8 @@ def _case(
     elif violations:
         fail = ET.SubElement(case, "failure", message=violations[0], type="SafetyViolation")
         fail.text = "\n".join(violations)
+    elif skipped is not None:
+        ET.SubElement(case, "skipped", message=skipped)
     out = [f"{k}: {_text(v)}" for k, v in figures.items()] + list(notes)
     ET.SubElement(case, "system-out").text = "\n".join(out)
     return case
@@ -106,8 +117,13 @@ def _count(suite: ET.Element) -> None:
     suite.set("tests", str(len(cases)))
     suite.set("failures", str(sum(1 for c in cases if c.find("failure") is not None)))
     suite.set("errors", str(sum(1 for c in cases if c.find("error") is not None)))
-    suite.set("skipped", "0")
+    suite.set("skipped", str(sum(1 for c in cases if c.find("skipped") is not None)))
     suite.set("time", f"{sum(float(c.get('time', '0')) for c in cases):.3f}")
+
+
+def _invalid_note(runs: list[dict[str, Any]]) -> str | None:
+    bad = [r.get("run", "?") for r in runs if r.get("invalid")]
+    return f"INVALID run(s), their figures do not count: {', '.join(bad)}" if bad else None
 
 
 def junit_xml(result: dict[str, Any]) -> str:
@@ -121,39 +137,58 @@ def junit_xml(result: dict[str, Any]) -> str:
             if k in meta:
                 ET.SubElement(props, "property", name=k, value=_text(meta[k]))
     cls = "hil.campaign.runs"
-    base = result.get("baseline")
-    if base:
-        rr_ = result.get("run_to_run")
-        notes = (
-            [f"run to run: max dev {_text(rr_.get('max_dev_K'))} K from {rr_['from_s']:g} s"]
-            if rr_
-            else []
-        )
+    bases = result.get("baselines") or ([result["baseline"]] if result.get("baseline") else [])
+    if bases:
+        band = result.get("noise_band") or {}
+        notes = [
+            f"run-to-run band: {_text(band.get('band_K'))} K from {_text(band.get('from_s'))} s"
+            + (f" ({band['note']})" if band.get("note") else "")
+        ]
+        figs: dict[str, Any] = {"runs": len(bases), "band_K": band.get("band_K")}
+        for i, r in enumerate(bases, 1):
+            figs.update({f"r{i}.{k}": v for k, v in run_figures(r).items()})
         _case(
             runs,
             "baseline",
             cls,
-            time_s=base.get("wall_s"),
-            violations=base.get("safety_violations", []),
-            figures=run_figures(base),
-            error=base.get("error"),
+            time_s=sum(float(r.get("wall_s") or 0.0) for r in bases),
+            violations=[f"{r['run']}: {v}" for r in bases for v in r.get("safety_violations", [])],
+            figures=figs,
             notes=notes,
+            skipped=_invalid_note(bases),
         )
-    for r in result.get("faults", []):
+    for e in result.get("faults", []):
+        reps = e.get("replicates", [])
+        eff = e.get("effect") or {}
+        figs = {
+            "kind": e.get("kind"),
+            "replicates": e.get("n"),
+            "expected": ", ".join(e.get("expected") or []) or "none",
+            "detected_k": e.get("detected_k"),
+            "effect_max_dev_K_median": (eff.get("max_dev_K") or {}).get("median"),
+            "effect_vs_band": eff.get("vs_band"),
+            "band_K": eff.get("band_K"),
+        }
+        for mech, st in (e.get("detection_s") or {}).items():
+            figs[f"detection_s.{mech}"] = (
+                f"{st['min']:g}/{st['median']:g}/{st['max']:g}" if st else None
+            )
+        for i, r in enumerate(reps, 1):
+            figs.update({f"r{i}.{k}": v for k, v in run_figures(r).items()})
         notes = []
-        if r.get("fault", "none") != "none" and not r.get("detected") and "error" not in r:
-            notes.append("finding: not detected (not a safety violation)")
-        if "recovery_s" in r and r["recovery_s"] is None:
+        if any("recovery_s" in r and r["recovery_s"] is None for r in reps):
             notes.append("finding: not recovered within the run (not a safety violation)")
+        if e.get("other_changes"):
+            notes.append(f"other changes (not detection): {e['other_changes']}")
         _case(
             runs,
-            r["fault"],
+            e["fault"],
             cls,
-            time_s=r.get("wall_s"),
-            violations=r.get("safety_violations", []),
-            figures=run_figures(r),
-            error=r.get("error"),
+            time_s=sum(float(r.get("wall_s") or 0.0) for r in reps),
+            violations=e.get("safety_violations", []),
+            figures=figs,
             notes=notes,
+            skipped=_invalid_note(reps),
         )
     _count(runs)
     bi = result.get("bad_input") or {}
