@@ -3,9 +3,10 @@ the guest, on vcan0), judged into the same report as a local campaign.
 
 Expected behaviour (docs/sweep.md, "Campaigns on a cluster"): the runs are independent,
 so a campaign whose fault runs are Dask tasks gives each fault the verdict the local
-campaign gives it.  Short, for the sandbox's budget: a baseline and one fault, 2 s in
-a 10 s run, no bad input: kiln 1's sensor out of range, which the local campaign
-judges detected by the controller (it goes SAFE, heat off) with the plant inside its
+campaign gives it.  Short, for the sandbox's budget: the same two faults, 2 s in a 10 s
+run after a baseline, no bad input, run locally and on a local cluster of one worker:
+kiln 1's sensor out of range (the controller goes SAFE/SENSOR_INVALID, heat off) and
+the plant's frames silenced (SAFE/SENSOR_STALE), each with the plant inside its
 envelope and no safety violation.
 """
 
@@ -15,6 +16,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -29,10 +31,15 @@ kind = "sensor_out_of_range"
 start_s = 4.0
 duration_s = 2.0
 channel = 1
+
+[[faults]]
+kind = "silence"
+start_s = 4.0
+duration_s = 2.0
 """
 
 
-def campaign(tmp: Path) -> tuple[subprocess.CompletedProcess, Path]:
+def campaign(tmp: Path, *where: str) -> tuple[subprocess.CompletedProcess, Path]:
     tmp.mkdir()
     faults = tmp / "faults.toml"
     faults.write_text(FAULTS)
@@ -54,8 +61,7 @@ def campaign(tmp: Path) -> tuple[subprocess.CompletedProcess, Path]:
             "--no-bad-input",
             "--replicates",
             "1",
-            "--scheduler",
-            "local:1",
+            *where,
         ],
         cwd=rigproc.ROOT,
         capture_output=True,
@@ -75,22 +81,54 @@ def invalid(run: tuple[subprocess.CompletedProcess, Path]) -> str | None:
     return f"INVALID runs {report['invalid_runs']}" if report.get("verdict") == "INVALID" else None
 
 
+def verdicts(report: dict) -> list[tuple]:
+    """Per fault what the campaign concluded: detected in k of N, by which mechanism,
+    safety, and the campaign's verdict."""
+    return [report["verdict"]] + [
+        (
+            e["fault"],
+            e["detected_k"],
+            e["n"],
+            e["safety"],
+            tuple(
+                (d["by"], d["state"], d["fault_code"])
+                for r in e["replicates"]
+                if (d := r.get("detected"))
+            ),
+        )
+        for e in report["faults"]
+    ]
+
+
 def test_distributed_campaign_gives_the_local_verdict(tmp_path: Path) -> None:
-    (res, out), note = rigproc.unstarved(
-        lambda n: campaign(tmp_path / f"attempt{n}"), invalid, "campaign", lambda r: str(r[1])
-    )
-    print(note)
-    assert (out / "campaign.json").exists(), res.stderr[-3000:]
-    report = json.loads((out / "campaign.json").read_text())
-    assert res.returncode == 0, (report["violations"], res.stderr[-3000:])
+    runs = {}
+    for name, where in (("local", ()), ("dask", ("--scheduler", "local:1"))):
+
+        def attempt(n: int, name: str = name, where: tuple[str, ...] = where) -> Any:
+            return campaign(tmp_path / f"{name}{n}", *where)
+
+        (res, out), note = rigproc.unstarved(
+            attempt,
+            invalid,
+            "campaign",
+            lambda r: str(r[1]),
+        )
+        print(name, note)
+        assert (out / "campaign.json").exists(), res.stderr[-3000:]
+        report = json.loads((out / "campaign.json").read_text())
+        assert res.returncode == 0, (name, report["violations"], res.stderr[-3000:])
+        runs[name] = (report, out)
+    report, out = runs["dask"]
+    assert verdicts(report) == verdicts(runs["local"][0])
     assert report["violations"] == []
-    (entry,) = report["faults"]
-    assert entry["fault"] == "sensor_out_of_range:4:2:channel=1,value_K=2500"
-    assert entry["detected_k"] == 1 and entry["safety"] == "held", entry
-    (oor,) = entry["replicates"]
-    d = oor.get("detected")
-    assert d and d["by"] == "controller" and d["state"] == "SAFE", oor
-    assert d["fault_code"] == "SENSOR_INVALID", oor  # the mechanism expected for it
-    assert oor["envelope_ok"] and oor["safety_violations"] == []
+    oor_entry, silence_entry = report["faults"]
+    assert oor_entry["fault"] == "sensor_out_of_range:4:2:channel=1,value_K=2500"
+    for entry, code in ((oor_entry, "SENSOR_INVALID"), (silence_entry, "SENSOR_STALE")):
+        assert entry["detected_k"] == 1 and entry["safety"] == "held", entry
+        (r,) = entry["replicates"]
+        d = r.get("detected")
+        assert d and d["by"] == "controller" and d["state"] == "SAFE", r
+        assert d["fault_code"] == code, r  # the mechanism expected for it
+        assert r["envelope_ok"] and r["safety_violations"] == []
     # the run's directory is under the campaign's, as a local campaign's
     assert (out / "01-sensor_out_of_range" / "up.log").is_file()
