@@ -196,13 +196,6 @@ def run_bad_input(tmp: Path, *, fuzz_n: int, config_examples: int) -> dict[str, 
     }
 
 
-def run_processes(run_dir: Path) -> list[str]:
-    """The live processes of a run directory (pid and command line each)."""
-    from hil.rig.ghosts import run_processes as live
-
-    return [str(p) for p in live(run_dir)]
-
-
 def plant_temps_on_bus(rig: Any, codec: Any, quiet_s: float) -> tuple[str, int]:
     """(channel, PlantTemps frames heard on the rig's bus in ``quiet_s`` wall s)."""
     from hil.runtime.bus import open_bus
@@ -235,6 +228,7 @@ def kill_up_check(report: dict[str, Any], rig: Any, codec: Any) -> None:
     import signal
 
     from hil.recording.rrd import partial_path
+    from hil.rig.ghosts import run_processes
 
     run_dir = Path(report["run_dir"])
     time.sleep(KILL_UP_GRACE_S)
