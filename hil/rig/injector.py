@@ -111,8 +111,7 @@ class Injector:
         self.errors: list[str] = []
         # What hil up itself injected, as it happens: the one record a kill_up leaves.
         self.events = EventLog(run_dir / "up.events.jsonl", source="up")
-        self._stepped: dict[int, float] = {}  # clock steps in force: fault id -> step_s
-        self._downed: set[int] = set()  # iface_down faults in force
+        self._in: set[int] = set()  # the clock steps and iface_downs in force (fault ids)
         self._fillers: dict[int, machine_faults.Filler] = {}
         self.disk_full: list[dict[str, object]] = []
         self._rigs: dict[int, _SecondRig] = {}
@@ -304,18 +303,19 @@ class Injector:
     def _clock_step(self, f: Any, start: bool) -> None:
         if start:
             machine_faults.step_clock(f.step_s)
-            self._stepped[id(f)] = f.step_s
+            self._in.add(id(f))
             log.warning("wall clock stepped by %+g s", f.step_s)
-        elif (step := self._stepped.pop(id(f), None)) is not None:
-            machine_faults.step_clock(-step)
-            log.warning("wall clock stepped back by %+g s", -step)
+        elif id(f) in self._in:
+            self._in.discard(id(f))
+            machine_faults.step_clock(-f.step_s)
+            log.warning("wall clock stepped back by %+g s", -f.step_s)
 
     def _iface_down(self, f: Any, start: bool) -> None:
         if start:
             machine_faults.set_link(self.channel, up=False)
-            self._downed.add(id(f))
-        elif id(f) in self._downed:
-            self._downed.discard(id(f))
+            self._in.add(id(f))
+        elif id(f) in self._in:
+            self._in.discard(id(f))
             machine_faults.set_link(self.channel, up=True)
 
     def _disk_full(self, f: Any, start: bool) -> None:
@@ -366,8 +366,7 @@ class Injector:
         """Whether machine fault ``f`` has started and not yet ended."""
         rig = self._rigs.get(id(f))
         return (
-            id(f) in self._stepped
-            or id(f) in self._downed
+            id(f) in self._in
             or id(f) in self._fillers
             or (rig is not None and rig.t0 is not None and rig.result is None)
         )
