@@ -265,17 +265,24 @@ def markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def verdict_line(result: dict[str, Any]) -> str:
+    """The line above the README's table: the verdict, the runs, the band."""
+    m, cnt = result["meta"], result.get("counts", {})
+    band = (result.get("noise_band") or {}).get("band_K")
+    return (
+        f"Verdict **{result['verdict']}**: {cnt.get('runs')} runs of {m['scenario']} "
+        f"({m['duration_s']:g} s each at {m['speed']:g}x, {m.get('replicates', 1)} per "
+        f"fault), {cnt.get('violations')} safety violations, {cnt.get('invalid_runs')} "
+        f"INVALID runs; run-to-run band {fmt(band, ' K')}."
+    )
+
+
 def readme_table(result: dict[str, Any]) -> str:
     """The README's campaign table: per fault the mechanism expected, detected in k of
     N, the detection time, the effect against the band, safety; the verdict and the
     band above it."""
-    m, cnt = result["meta"], result.get("counts", {})
-    band = (result.get("noise_band") or {}).get("band_K")
     lines = [
-        f"Verdict **{result['verdict']}**: {cnt.get('runs')} runs of {m['scenario']} "
-        f"({m['duration_s']:g} s each at {m['speed']:g}x, {m.get('replicates', 1)} per "
-        f"fault), {cnt.get('violations')} safety violations, {cnt.get('invalid_runs')} "
-        f"INVALID runs; run-to-run band {fmt(band, ' K')}.",
+        verdict_line(result),
         "",
         "| fault | expected mechanism | detected | detection time (s) | effect vs band | safety |",
         "|---|---|---|---|---|---|",
@@ -317,8 +324,12 @@ def short_label(label: str) -> str:
 def compact_table(result: dict[str, Any]) -> str:
     """:func:`readme_table` in four columns: fault, detection (k/N, the median time),
     effect (the median max deviation against the band), safety."""
-    head = readme_table(result).split("\n", 1)[0]
-    lines = [head, "", "| fault | detected | effect vs band | safety |", "|---|---|---|---|"]
+    lines = [
+        verdict_line(result),
+        "",
+        "| fault | detected | effect vs band | safety |",
+        "|---|---|---|---|",
+    ]
     for e in result["faults"]:
         det = detected_text(e)
         if e["expected"]:
